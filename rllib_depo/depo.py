@@ -1,0 +1,434 @@
+"""Diversity-regularized Ensemble Policy Optimization (DEPO) for RLlib's new API stack.
+
+Paper: "Ensemble Policy Optimization with Diversity Regularization". Design
+decisions the paper leaves open are settled in the project's DESIGN.md.
+
+One training iteration:
+
+1. Sampling (Sec. 3.2): member k acts alone in its own vector sub-envs
+   (sub-env j is driven by member ``j mod K``) and collects about n = N/K steps;
+   the behaviour member, its log-prob and its distribution inputs are stored
+   per step.
+2. The learner connector (`DEPOAdvantages`) forms the shared batch of all
+   members' rows and computes behaviour-critic task advantages (Eq. 10),
+   diversity rewards against delayed targets (Eqs. 19, 21) and DVN advantages.
+3. The learner (`DEPOTorchLearner`) minimises the Two-side Clip loss (Eq. 18)
+   and the diversity surrogate, fuses their gradients per member (Eq. 20),
+   trains critics and DVNs, and Polyak-averages the targets (Eq. 21).
+4. Evaluation scores the Eq. 6 ensemble and every member separately.
+"""
+
+import logging
+from typing import Any, Dict, List, Optional, Type, Union
+
+import gymnasium as gym
+import numpy as np
+from typing_extensions import Self
+
+from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.algorithms.ppo.ppo import PPO, PPOConfig
+from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+from ray.rllib.env.env_context import EnvContext
+from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.metrics import (
+    ALL_MODULES,
+    ENV_RUNNER_RESULTS,
+    ENV_RUNNER_SAMPLING_TIMER,
+    LEARNER_RESULTS,
+    LEARNER_UPDATE_TIMER,
+    NUM_ENV_STEPS_SAMPLED_LIFETIME,
+    NUM_MODULE_STEPS_TRAINED_LIFETIME,
+    SYNCH_WORKER_WEIGHTS_TIMER,
+    TIMERS,
+)
+
+from rllib_depo.callbacks import log_member_episode_return, unwrap_module
+
+logger = logging.getLogger(__name__)
+
+# ---- Metric keys (documented in README.md; tests import them) -----------------
+# result["learners"]["default_policy"][member_key(k, NAME)]
+TASK_LOSS = "task_loss"
+DIVERSITY_LOSS = "diversity_loss"
+VF_LOSS = "vf_loss"
+DVN_LOSS = "dvn_loss"
+KL = "kl"
+MEAN_RATIO = "mean_ratio"
+DIVERSITY_REWARD_MEAN = "diversity_reward_mean"
+OBJECTIVE_SIMILARITY = "objective_similarity"
+KL_COEFF = "kl_coeff"
+# Order of the per-member statistics the learner accumulates per minibatch.
+LEARNER_METRICS = [
+    TASK_LOSS,
+    DIVERSITY_LOSS,
+    VF_LOSS,
+    DVN_LOSS,
+    KL,
+    MEAN_RATIO,
+    DIVERSITY_REWARD_MEAN,
+    OBJECTIVE_SIMILARITY,
+]
+MEMBER_LEARNER_METRICS = LEARNER_METRICS + [KL_COEFF]
+# result["env_runners"][member_key(k, ...)]
+EPISODE_RETURN_MEAN = "episode_return_mean"
+NUM_ENV_STEPS_SAMPLED_MEMBER = "num_env_steps_sampled"
+# result["evaluation"][ENSEMBLE_EVAL]["episode_return_mean"], and per member_{k}.
+ENSEMBLE_EVAL = "ensemble"
+
+
+def member_key(k: int, name: str) -> str:
+    """``member_{k}/{name}``: the key of member k's copy of a metric."""
+    return f"member_{k}/{name}"
+
+
+class DEPOConfig(PPOConfig):
+    """Configuration of a DEPO algorithm; PPO's settings plus DEPO's.
+
+    Defaults are the paper's (Tables 6 and 7, Hopper column where they differ
+    per env): K=5, gamma 0.99, tau 0.005, grad clip 10, KL coefficient 1.0,
+    train batch 10,000, minibatch 1024, 20 epochs, lr 1e-4, lambda 1.0,
+    256x256 ReLU networks.
+
+    Example:
+        >>> from rllib_depo import DEPOConfig
+        >>> config = (
+        ...     DEPOConfig()
+        ...     .environment("Hopper-v5")
+        ...     .env_runners(num_env_runners=1, num_envs_per_env_runner=5)
+        ...     .training(num_policies=5, train_batch_size=2000, minibatch_size=256)
+        ... )
+        >>> algo = config.build_algo()  # doctest: +SKIP
+        >>> result = algo.train()  # doctest: +SKIP
+    """
+
+    def __init__(self, algo_class=None):
+        super().__init__(algo_class=algo_class or DEPO)
+        # DEPO settings (paper defaults).
+        self.num_policies = 5
+        self.tau = 0.005
+        self.use_diversity = True
+        self.use_dvn = True
+        self.use_delayed_update = True
+        self.use_two_side_clip = True
+        self.normalize_advantages = True
+        self.critic_on_shared_batch = False
+        # PPO settings DEPO sets differently (Tables 6, 7).
+        self.gamma = 0.99
+        self.lambda_ = 1.0
+        self.lr = 1e-4
+        self.kl_coeff = 1.0
+        self.kl_target = 0.01
+        self.grad_clip = 10.0
+        self.train_batch_size = 10000
+        self.minibatch_size = 1024
+        self.num_epochs = 20
+        # One env copy per member by default; see `validate()`.
+        self.num_envs_per_env_runner = self.num_policies
+        self._num_envs_set_by_user = False
+        # Per-member episode returns.
+        self.callbacks_on_episode_end = [log_member_episode_return]
+
+    @override(PPOConfig)
+    def get_default_rl_module_spec(self) -> RLModuleSpec:
+        from rllib_depo.torch.depo_torch_rl_module import DEPOTorchRLModule
+
+        return RLModuleSpec(module_class=DEPOTorchRLModule)
+
+    @override(PPOConfig)
+    def get_default_learner_class(self):
+        if self.framework_str != "torch":
+            raise ValueError(f"DEPO supports framework='torch' only; got {self.framework_str!r}.")
+        from rllib_depo.torch.depo_torch_learner import DEPOTorchLearner
+
+        return DEPOTorchLearner
+
+    @override(AlgorithmConfig)
+    def env_runners(self, *args, num_envs_per_env_runner=NotProvided, **kwargs) -> Self:
+        if num_envs_per_env_runner is not NotProvided:
+            self._num_envs_set_by_user = True
+        return super().env_runners(*args, num_envs_per_env_runner=num_envs_per_env_runner, **kwargs)
+
+    @override(AlgorithmConfig)
+    def callbacks(self, *args, on_episode_end=NotProvided, **kwargs) -> Self:
+        super().callbacks(*args, on_episode_end=on_episode_end, **kwargs)
+        # Keep DEPO's per-member return logging next to the user's callbacks.
+        fns = self.callbacks_on_episode_end
+        fns = [] if fns is None else (list(fns) if isinstance(fns, (list, tuple)) else [fns])
+        if log_member_episode_return not in fns:
+            fns.insert(0, log_member_episode_return)
+        self.callbacks_on_episode_end = fns
+        return self
+
+    @override(PPOConfig)
+    def training(
+        self,
+        *,
+        num_policies: Optional[int] = NotProvided,
+        tau: Optional[float] = NotProvided,
+        use_diversity: Optional[bool] = NotProvided,
+        use_dvn: Optional[bool] = NotProvided,
+        use_delayed_update: Optional[bool] = NotProvided,
+        use_two_side_clip: Optional[bool] = NotProvided,
+        normalize_advantages: Optional[bool] = NotProvided,
+        critic_on_shared_batch: Optional[bool] = NotProvided,
+        **kwargs,
+    ) -> Self:
+        """Sets DEPO's training settings (and, through ``**kwargs``, PPO's).
+
+        Args:
+            num_policies: Ensemble size K (paper: 5; Table 2 studies 1, 3, 5, 10).
+                Each member gets N/K of the N sampled steps. Unless you set
+                ``num_envs_per_env_runner`` yourself, it follows K so that every
+                member drives its own env copy on every env runner.
+            tau: Polyak coefficient of the delayed-update targets, Eq. 21
+                (paper: 0.005), in (0, 1]. 1.0 makes the target the latest actor.
+            use_diversity: Diversity regularisation (Sec. 3.5: diversity reward,
+                DVN, FDM fusion). False trains on the task gradient only.
+            use_dvn: Estimate diversity advantages with the Diversity Value
+                Network (paper: True). False uses the discounted diversity
+                return, which Table 4 shows has high variance.
+            use_delayed_update: Measure diversity against the delayed-update
+                targets (Eq. 21, paper: True); False uses the current members.
+            use_two_side_clip: Two-side Clip surrogate, Eq. 18 (paper: True);
+                False uses PPO's clip, Eq. 5, with the same ratio.
+            normalize_advantages: Standardise task advantages over the shared
+                batch and diversity advantages per member. Table 7 says False,
+                yet Table 4 shows removing normalisation drops Walker2d from
+                6179 to 1105; this project defaults to True (DESIGN.md).
+            critic_on_shared_batch: Train critic k on the whole shared batch
+                instead of the rows member k collected (default False: critic k
+                estimates v_{pi_k}, Eq. 2).
+            **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
+                differ from PPO's: ``kl_coeff`` 1.0 (adapted per member against
+                ``kl_target`` 0.01), ``grad_clip`` 10 (applied per member),
+                ``lr`` 1e-4, ``gamma`` 0.99, ``lambda_`` 1.0,
+                ``train_batch_size`` 10000, ``minibatch_size`` 1024,
+                ``num_epochs`` 20. ``entropy_coeff`` (0) adds an entropy bonus to
+                the task loss.
+
+        Returns:
+            This updated config.
+        """
+        super().training(**kwargs)
+        if num_policies is not NotProvided:
+            self.num_policies = num_policies
+            if not self._num_envs_set_by_user and isinstance(num_policies, int) and num_policies >= 1:
+                self.num_envs_per_env_runner = num_policies
+        if tau is not NotProvided:
+            self.tau = tau
+        if use_diversity is not NotProvided:
+            self.use_diversity = use_diversity
+        if use_dvn is not NotProvided:
+            self.use_dvn = use_dvn
+        if use_delayed_update is not NotProvided:
+            self.use_delayed_update = use_delayed_update
+        if use_two_side_clip is not NotProvided:
+            self.use_two_side_clip = use_two_side_clip
+        if normalize_advantages is not NotProvided:
+            self.normalize_advantages = normalize_advantages
+        if critic_on_shared_batch is not NotProvided:
+            self.critic_on_shared_batch = critic_on_shared_batch
+        return self
+
+    @property
+    @override(PPOConfig)
+    def _model_config_auto_includes(self) -> Dict[str, Any]:
+        return super()._model_config_auto_includes | {
+            "num_policies": self.num_policies,
+            "fcnet_hiddens": [256, 256],
+            "fcnet_activation": "relu",
+        }
+
+    @override(PPOConfig)
+    def validate(self) -> None:
+        # DEPO's own checks first: they explain the fix better than PPO's.
+        k = self.num_policies
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            self._value_error(
+                f"num_policies={k!r} is invalid: DEPO needs an ensemble of at least one "
+                "policy. Set `.training(num_policies=K)` with an integer K >= 1 "
+                "(the paper uses 5)."
+            )
+        if isinstance(self.tau, bool) or not isinstance(self.tau, (int, float)) or not 0.0 < self.tau <= 1.0:
+            self._value_error(
+                f"tau={self.tau!r} is outside (0, 1]: the delayed-update target of Eq. 21 "
+                "moves by tau toward the latest actor each iteration. Set "
+                "`.training(tau=...)` in (0, 1] (the paper uses 0.005)."
+            )
+        user_k = (self._model_config or {}).get("num_policies") if isinstance(self._model_config, dict) else None
+        if user_k is not None and user_k != k:
+            self._value_error(
+                f"model_config num_policies={user_k} disagrees with num_policies={k}. Set the "
+                "ensemble size with `.training(num_policies=...)` only."
+            )
+        if not self.in_evaluation:
+            n_envs = self.num_envs_per_env_runner
+            if n_envs % k != 0:
+                self._value_error(
+                    f"num_envs_per_env_runner={n_envs} is not a multiple of num_policies={k}: "
+                    f"sub-env j is driven by member j mod {k}, so with {n_envs} envs per "
+                    "env runner some members would get fewer env copies than others. Set "
+                    f"`.env_runners(num_envs_per_env_runner={k})` or another multiple of {k}."
+                )
+            tbs = self.train_batch_size_per_learner or self.train_batch_size
+            if isinstance(tbs, int) and tbs < k:
+                self._value_error(
+                    f"train batch {tbs} is smaller than num_policies={k}: every member must "
+                    "collect at least one step (n = N/K). Increase train_batch_size."
+                )
+            rfl = self.rollout_fragment_length
+            if isinstance(rfl, int) and isinstance(tbs, int) and tbs < k * rfl:
+                self._value_error(
+                    f"train batch {tbs} is smaller than num_policies ({k}) x "
+                    f"rollout_fragment_length ({rfl}) = {k * rfl}: one sample round of the "
+                    "members' env copies would already overshoot it. Use "
+                    "rollout_fragment_length='auto' or a larger train_batch_size."
+                )
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            self._value_error(f"grad_clip={self.grad_clip!r} must be > 0 or None.")
+        if self.framework_str != "torch":
+            self._value_error(f"DEPO supports framework='torch' only; got {self.framework_str!r}.")
+        super().validate()
+
+
+def probe_env_spaces(config: AlgorithmConfig):
+    """The (observation, action) spaces of one env copy, made the way env runners make it.
+
+    Raises a ValueError naming the env when it cannot be created.
+    """
+    if config.observation_space is not None and config.action_space is not None:
+        return config.observation_space, config.action_space
+    from ray.tune.registry import ENV_CREATOR, _global_registry
+
+    env_spec = config.env
+    ctx = EnvContext(config.env_config or {}, worker_index=0)
+    try:
+        if isinstance(env_spec, str) and _global_registry.contains(ENV_CREATOR, env_spec):
+            env = _global_registry.get(ENV_CREATOR, env_spec)(ctx)
+        elif callable(env_spec):
+            env = env_spec(ctx)
+        elif isinstance(env_spec, str):
+            env = gym.make(env_spec, **(config.env_config or {}))
+        else:
+            raise ValueError(
+                "no environment is set; call `.environment('Hopper-v5')` (a gymnasium id, "
+                "an id registered with ray.tune.register_env, or an env class)."
+            )
+    except (gym.error.Error, ValueError, TypeError, ImportError, ModuleNotFoundError) as e:
+        raise ValueError(
+            f"DEPO cannot create env {env_spec!r}: {e}. Use a registered gymnasium id "
+            "(e.g. 'Hopper-v5'; MuJoCo tasks need `pip install \"gymnasium[mujoco]\"`) or "
+            "register it with ray.tune.register_env."
+        ) from e
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+class DEPO(PPO):
+    """Diversity-regularized Ensemble Policy Optimization (see module docstring)."""
+
+    @classmethod
+    @override(PPO)
+    def get_default_config(cls) -> DEPOConfig:
+        return DEPOConfig()
+
+    @override(Algorithm)
+    def setup(self, config: AlgorithmConfig) -> None:
+        # Fail on an env DEPO cannot handle before any actor starts.
+        from rllib_depo.torch.depo_torch_rl_module import check_spaces
+
+        check_spaces(*probe_env_spaces(self.config))
+        super().setup(config)
+
+    @override(PPO)
+    def training_step(self) -> None:
+        """Sample (each member on its own env copies), update on the shared batch, sync."""
+        with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
+            episodes, env_runner_results = synchronous_parallel_sample(
+                worker_set=self.env_runner_group,
+                max_env_steps=self.config.total_train_batch_size,
+                sample_timeout_s=self.config.sample_timeout_s,
+                _uses_new_env_runners=True,
+                _return_metrics=True,
+            )
+            if not episodes:
+                return
+            self.metrics.aggregate(env_runner_results, key=ENV_RUNNER_RESULTS)
+            self._log_member_steps(episodes)
+
+        with self.metrics.log_time((TIMERS, LEARNER_UPDATE_TIMER)):
+            learner_results = self.learner_group.update(
+                episodes=episodes,
+                timesteps={
+                    NUM_ENV_STEPS_SAMPLED_LIFETIME: self.metrics.peek(
+                        (ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME)
+                    ),
+                    NUM_MODULE_STEPS_TRAINED_LIFETIME: self.metrics.peek(
+                        (LEARNER_RESULTS, ALL_MODULES, NUM_MODULE_STEPS_TRAINED_LIFETIME), default=0
+                    ),
+                },
+                num_epochs=self.config.num_epochs,
+                minibatch_size=self.config.minibatch_size,
+                shuffle_batch_per_epoch=self.config.shuffle_batch_per_epoch,
+            )
+            self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
+
+        with self.metrics.log_time((TIMERS, SYNCH_WORKER_WEIGHTS_TIMER)):
+            modules_to_update = set(learner_results[0].keys()) - {ALL_MODULES}
+            self.env_runner_group.sync_weights(
+                from_worker_or_learner_group=self.learner_group,
+                policies=modules_to_update,
+                inference_only=True,
+            )
+
+    def _log_member_steps(self, episodes) -> None:
+        from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
+
+        steps = np.zeros(self.config.num_policies, dtype=np.int64)
+        for ep in episodes:
+            if len(ep) > 0:
+                steps[int(ep.get_extra_model_outputs(MEMBER_INDEX_COLUMN, indices=0))] += len(ep)
+        for k, n in enumerate(steps):
+            self.metrics.log_value(
+                (ENV_RUNNER_RESULTS, member_key(k, NUM_ENV_STEPS_SAMPLED_MEMBER)), int(n), window=1
+            )
+
+    # ---- evaluation: the Eq. 6 ensemble and every member ---------------------
+
+    def _set_eval_policy_mode(self, mode) -> None:
+        def set_mode(env_runner):
+            unwrap_module(env_runner.module).set_policy_mode(mode)
+
+        group = self.eval_env_runner_group
+        if group is None:
+            set_mode(self.env_runner)
+        else:
+            group.foreach_env_runner(set_mode, local_env_runner=group.local_env_runner is not None)
+
+    @override(Algorithm)
+    def evaluate(self, parallel_train_future=None) -> Dict:
+        """Evaluates the ensemble (Eq. 6) and each member under ``evaluation_config``.
+
+        Returns ``{"ensemble": {...}, "member_0": {...}, ..., "env_runners": {...}}``
+        where each value holds RLlib's env-runner metrics of that policy
+        (``episode_return_mean``, ...) and ``env_runners`` repeats the
+        ensemble's, so RLlib-style keys keep working.
+        """
+        from rllib_depo.torch.depo_torch_rl_module import ENSEMBLE
+
+        results: Dict[str, Any] = {}
+        modes: List[Union[str, int]] = [ENSEMBLE] + list(range(self.config.num_policies))
+        try:
+            for mode in modes:
+                self._set_eval_policy_mode(mode)
+                res = super().evaluate(parallel_train_future=parallel_train_future)
+                name = ENSEMBLE_EVAL if mode == ENSEMBLE else f"member_{mode}"
+                results[name] = dict(res.get(ENV_RUNNER_RESULTS, {}))
+        finally:
+            self._set_eval_policy_mode(None)
+        results[ENV_RUNNER_RESULTS] = results[ENSEMBLE_EVAL]
+        return results

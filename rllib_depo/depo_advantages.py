@@ -1,0 +1,128 @@
+"""Learner connector piece: DEPO's advantages on the shared batch (DESIGN.md 1, steps 2-5).
+
+Runs once per training iteration, before the SGD epochs, on the batch of all
+members' episodes (the shared batch, Sec. 3.2), after
+``AddOneTsToEpisodesAndTruncate`` has added one bootstrap row to every chunk:
+
+- task advantages ``A_{pi_i}`` (Eq. 10): GAE(gamma, lambda) of every trajectory
+  with the critic of the member i that collected it, value targets
+  ``A + v_i(s)``; standardised over the shared batch;
+- diversity rewards ``r_d^(k)(s)`` (Eq. 19) of every member k on every row,
+  against the delayed-update targets (Eq. 21), or the current members when the
+  delayed update is off;
+- diversity advantages: GAE over ``r_d^(k)`` with member k's DVN values
+  (Sec. 3.5), or the discounted diversity return without DVN; standardised per
+  member.
+"""
+
+from typing import Any, Dict, List, Optional
+
+import torch
+
+from ray.rllib.connectors.connector_v2 import ConnectorV2
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.columns import Columns
+from ray.rllib.evaluation.postprocessing import Postprocessing
+from ray.rllib.utils.annotations import override
+
+from rllib_depo import objectives
+from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
+
+DIV_REWARDS = "depo_div_rewards"
+DIV_ADVANTAGES = "depo_div_advantages"
+DIV_VALUE_TARGETS = "depo_div_value_targets"
+
+
+class DEPOAdvantages(ConnectorV2):
+    """Adds ``advantages``, ``value_targets`` and the ``(N, K)`` diversity columns."""
+
+    def __init__(
+        self,
+        input_observation_space=None,
+        input_action_space=None,
+        *,
+        gamma: float,
+        lambda_: float,
+        use_diversity: bool = True,
+        use_dvn: bool = True,
+        use_delayed_update: bool = True,
+        normalize_advantages: bool = True,
+    ):
+        super().__init__(input_observation_space, input_action_space)
+        self.gamma = gamma
+        self.lambda_ = lambda_
+        self.use_diversity = use_diversity
+        self.use_dvn = use_dvn
+        self.use_delayed_update = use_delayed_update
+        self.normalize_advantages = normalize_advantages
+
+    @override(ConnectorV2)
+    def __call__(
+        self,
+        *,
+        rl_module,
+        batch: Dict[str, Any],
+        episodes: List[Any],
+        explore: Optional[bool] = None,
+        shared_data: Optional[dict] = None,
+        **kwargs,
+    ) -> Any:
+        if DEFAULT_MODULE_ID not in batch:
+            return batch
+        module = rl_module[DEFAULT_MODULE_ID]
+        module = module.unwrapped() if hasattr(module, "unwrapped") else module
+        columns = batch[DEFAULT_MODULE_ID]
+        device = next(module.parameters()).device
+        with torch.no_grad():
+            columns.update(self.compute(module, columns, device))
+        return batch
+
+    def compute(self, module, columns: Dict[str, Any], device) -> Dict[str, torch.Tensor]:
+        """The new columns for one module's batch (tensors on ``device``)."""
+
+        def col(name, dtype=torch.float32):
+            return torch.as_tensor(columns[name], device=device).to(dtype)
+
+        obs = col(Columns.OBS)
+        rewards = col(Columns.REWARDS)
+        terminateds = col(Columns.TERMINATEDS)
+        truncateds = col(Columns.TRUNCATEDS)
+        member = col(MEMBER_INDEX_COLUMN, torch.long)
+        if Columns.LOSS_MASK in columns:
+            mask = col(Columns.LOSS_MASK, torch.bool)
+        else:
+            mask = torch.ones_like(rewards, dtype=torch.bool)
+        rows = torch.arange(obs.shape[0], device=device)
+
+        # Task advantages with the behaviour critic (Eq. 10's A_{pi_i}).
+        behaviour_values = module.critic_values(obs)[member, rows]
+        adv = objectives.gae(rewards, behaviour_values, terminateds, truncateds, self.gamma, self.lambda_)
+        out = {
+            Postprocessing.VALUE_TARGETS: adv + behaviour_values,
+            Postprocessing.ADVANTAGES: (
+                objectives.masked_standardize(adv, mask) if self.normalize_advantages else adv
+            ),
+        }
+        if not self.use_diversity:
+            return out
+
+        # Diversity reward of every member on every row (Eq. 19, targets Eq. 21).
+        means = module.actor_means(obs)
+        targets = module.actor_means(obs, target=True) if self.use_delayed_update else means
+        div_rewards = objectives.diversity_reward(means, targets).transpose(0, 1)  # (N, K)
+        if self.use_dvn:
+            div_values = module.dvn_values(obs).transpose(0, 1)  # (N, K)
+            div_adv = objectives.gae(
+                div_rewards, div_values, terminateds, truncateds, self.gamma, self.lambda_
+            )
+            out[DIV_VALUE_TARGETS] = div_adv + div_values
+        else:
+            # Without DVN: the discounted diversity return is the advantage.
+            zeros = torch.zeros_like(div_rewards)
+            div_adv = objectives.gae(div_rewards, zeros, terminateds, truncateds, self.gamma, 1.0)
+            out[DIV_VALUE_TARGETS] = div_adv
+        out[DIV_REWARDS] = div_rewards
+        out[DIV_ADVANTAGES] = (
+            objectives.masked_standardize(div_adv, mask) if self.normalize_advantages else div_adv
+        )
+        return out

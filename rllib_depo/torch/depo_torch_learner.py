@@ -1,0 +1,275 @@
+"""DEPO's torch learner: TSC loss, DVN, FDM gradient fusion, per member, batched over K.
+
+Per minibatch (DESIGN.md section 1, steps 6-7), for all K members at once:
+
+- task loss: Two-side Clip surrogate (Eq. 18) of the shared batch with
+  ``rho = pi_k / pi_i`` (i the row's behaviour member, Eq. 10), plus
+  ``kl_coeff_k * KL(pi_i || pi_k)``;
+- diversity loss: the same surrogate with member k's diversity advantages;
+- critic k: squared error to the task value targets on the rows k collected;
+- DVN k: squared error to its diversity value targets on all rows.
+
+Two backward passes give the diversity gradient g_d and the task gradient g_t
+of all members; with several learners both are averaged across learners; then
+Eq. 20 fuses them per member over the actor's parameters, and each member's
+gradient is clipped to global norm ``grad_clip`` on its own.
+"""
+
+import contextlib
+from typing import Any, Dict, List
+
+import numpy as np
+import torch
+
+from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.learner.torch.torch_learner import TorchLearner
+from ray.rllib.evaluation.postprocessing import Postprocessing
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
+
+from rllib_depo import objectives
+from rllib_depo.depo import LEARNER_METRICS, DIVERSITY_REWARD_MEAN, KL, KL_COEFF, member_key
+from rllib_depo.depo_advantages import DIV_ADVANTAGES, DIV_REWARDS, DIV_VALUE_TARGETS
+from rllib_depo.depo_learner import DEPOLearner
+from rllib_depo.torch.depo_torch_rl_module import DVN_VALUES, LOG_STD, MEANS, MEMBER_INDEX_COLUMN
+
+
+def own_rows_index(member: torch.Tensor, num_members: int):
+    """``(B,)`` behaviour-member ids to a padded ``(K, M)`` row index and validity mask.
+
+    Row ``idx[k, j]`` is the j-th row collected by member k; ``valid[k, j]`` is
+    false on padding. Lets critic k run only on its own rows, batched over K.
+    """
+    order = torch.argsort(member, stable=True)
+    counts = torch.bincount(member, minlength=num_members)
+    width = max(int(counts.max().item()), 1)
+    starts = torch.cumsum(counts, 0) - counts
+    pos = torch.arange(width, device=member.device)
+    valid = pos[None, :] < counts[:, None]
+    gather = (starts[:, None] + pos[None, :]).clamp(max=member.shape[0] - 1)
+    return order[gather], valid
+
+
+class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
+    """Torch implementation of DEPO's update; see the module docstring."""
+
+    @override(DEPOLearner)
+    def build(self) -> None:
+        super().build()
+        self._depo_div_loss: Dict[ModuleID, TensorType] = {}
+        self._depo_metric_sums: Dict[ModuleID, TensorType] = {}
+        self._depo_num_minibatches: Dict[ModuleID, int] = {}
+        self._depo_similarity: Dict[ModuleID, TensorType] = {}
+
+    def _set_kl_coeffs(self, module_id, coeffs) -> None:
+        self.depo_kl_coeffs[module_id].data.copy_(torch.as_tensor(coeffs, device=self._device))
+
+    @override(TorchLearner)
+    def configure_optimizers_for_module(self, module_id: ModuleID, config=None) -> None:
+        # One Adam over the trainable tensors (target actors excluded). Adam is
+        # elementwise, so members share no optimizer state.
+        params = [p for p in self.get_parameters(self._module[module_id]) if p.requires_grad]
+        self.register_optimizer(
+            module_id=module_id,
+            optimizer=torch.optim.Adam(params),
+            params=params,
+            lr_or_lr_schedule=config.lr,
+        )
+
+    @staticmethod
+    def _param_groups(module, config):
+        actor = list(module.actor.parameters()) + [module.log_std]
+        others = list(module.critic.parameters())
+        if config.use_diversity and config.use_dvn:
+            others += list(module.dvn.parameters())
+        return actor, others
+
+    @override(TorchLearner)
+    def _uncompiled_update(self, batch: Dict, **kwargs):
+        """RLlib's update with the forward pass on the unwrapped module.
+
+        DEPO takes its two gradients with ``torch.autograd.grad`` and averages
+        them across learners itself, so DDP's reducer must never see the
+        forward pass.
+        """
+        self._compute_off_policyness(batch)
+        fwd_out = {
+            mid: self.module[mid].unwrapped().forward_train(mbatch) for mid, mbatch in batch.items()
+        }
+        loss_per_module = self.compute_losses(fwd_out=fwd_out, batch=batch)
+        gradients = self.compute_gradients(loss_per_module)
+        postprocessed_gradients = self.postprocess_gradients(gradients)
+        self.apply_gradients(postprocessed_gradients)
+        return fwd_out, loss_per_module, {}
+
+    @override(PPOTorchLearner)
+    def compute_loss_for_module(
+        self, *, module_id: ModuleID, config, batch: Dict[str, Any], fwd_out: Dict[str, TensorType]
+    ) -> TensorType:
+        module = self.module[module_id].unwrapped()
+        k = module.num_members
+        means = fwd_out[MEANS]  # (K, B, A)
+        log_std = fwd_out[LOG_STD][:, None, :]  # (K, 1, A)
+        actions = batch[Columns.ACTIONS].float()
+        mask = batch[Columns.LOSS_MASK].float() if Columns.LOSS_MASK in batch else torch.ones_like(
+            batch[Columns.ACTION_LOGP]
+        )
+        num_valid = mask.sum().clamp_min(1.0)
+
+        def masked_mean(x):  # (K, B) -> (K,)
+            return (x * mask).sum(dim=-1) / num_valid
+
+        surrogate = objectives.two_side_clip if config.use_two_side_clip else objectives.ppo_clip
+        # rho = pi_k(a|s) / pi_i(a|s), i the behaviour member (Eqs. 9-10).
+        logp = objectives.gaussian_log_prob(actions[None], means, log_std)
+        ratio = torch.exp(logp - batch[Columns.ACTION_LOGP].float()[None])
+        # Task objective, Eq. 18 (Eq. 5 with TSC off), on the shared batch.
+        task_surrogate = masked_mean(surrogate(ratio, batch[Postprocessing.ADVANTAGES][None], config.clip_param))
+        behaviour_mean, behaviour_log_std = batch[Columns.ACTION_DIST_INPUTS].float().chunk(2, dim=-1)
+        kl = masked_mean(objectives.gaussian_kl(behaviour_mean[None], behaviour_log_std[None], means, log_std))
+        entropy = objectives.gaussian_entropy(fwd_out[LOG_STD])
+        entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
+        task_loss = -task_surrogate
+        total = task_loss + self.depo_kl_coeffs[module_id] * kl - entropy_coeff * entropy
+
+        # Critic k on the rows member k collected (or on all rows).
+        obs = batch[Columns.OBS].float()
+        if config.critic_on_shared_batch:
+            values = module.critic_values(obs)
+            vf_err = (values - batch[Postprocessing.VALUE_TARGETS][None]).pow(2)
+            vf_loss = masked_mean(torch.clamp(vf_err, 0, config.vf_clip_param))
+        else:
+            idx, valid = own_rows_index(batch[MEMBER_INDEX_COLUMN].long(), k)
+            values = module.critic_values(obs[idx])  # (K, M)
+            vf_err = (values - batch[Postprocessing.VALUE_TARGETS][idx]).pow(2)
+            own_mask = valid.float() * mask[idx]
+            vf_loss = (torch.clamp(vf_err, 0, config.vf_clip_param) * own_mask).sum(-1) / own_mask.sum(
+                -1
+            ).clamp_min(1.0)
+        total = total + config.vf_loss_coeff * vf_loss
+
+        zeros = torch.zeros(k, device=means.device)
+        div_loss = dvn_loss = div_reward_mean = zeros
+        if config.use_diversity:
+            div_adv = batch[DIV_ADVANTAGES].float().transpose(0, 1)  # (K, B)
+            div_loss = -masked_mean(surrogate(ratio, div_adv, config.clip_param))
+            div_reward_mean = masked_mean(batch[DIV_REWARDS].float().transpose(0, 1))
+            if config.use_dvn:
+                dvn_err = (fwd_out[DVN_VALUES] - batch[DIV_VALUE_TARGETS].float().transpose(0, 1)).pow(2)
+                dvn_loss = masked_mean(dvn_err)
+                total = total + dvn_loss
+        self._depo_div_loss[module_id] = div_loss.sum() if config.use_diversity else None
+
+        stats = torch.stack([task_loss, div_loss, vf_loss, dvn_loss, kl, masked_mean(ratio), div_reward_mean])
+        self._accumulate(module_id, stats.detach())
+        # Members are independent: the gradient of the sum is each member's own.
+        return total.sum()
+
+    def _accumulate(self, module_id, stats):
+        if module_id in self._depo_metric_sums:
+            self._depo_metric_sums[module_id] += stats
+            self._depo_num_minibatches[module_id] += 1
+        else:
+            self._depo_metric_sums[module_id] = stats.clone()
+            self._depo_num_minibatches[module_id] = 1
+
+    def _average_across_learners(self, flat: torch.Tensor) -> torch.Tensor:
+        if self.config.num_learners > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.all_reduce(flat, op=torch.distributed.ReduceOp.SUM)
+            flat = flat / torch.distributed.get_world_size()
+        return flat
+
+    @override(TorchLearner)
+    def compute_gradients(self, loss_per_module: Dict[ModuleID, TensorType], **kwargs) -> ParamDict:
+        for optim in self._optimizer_parameters:
+            optim.zero_grad(set_to_none=True)
+        grads: ParamDict = {}
+        for module_id, task_loss in loss_per_module.items():
+            module = self.module[module_id].unwrapped()
+            config = self.config.get_config_for_module(module_id)
+            k = module.num_members
+            actor, others = self._param_groups(module, config)
+            div_loss = self._depo_div_loss.pop(module_id, None)
+            # Two backward passes for all K members: g_d, then g_t (+ critic, DVN).
+            div_grads = (
+                torch.autograd.grad(div_loss, actor, retain_graph=True) if div_loss is not None else None
+            )
+            task_grads = torch.autograd.grad(task_loss, actor + others)
+
+            # Flatten per member: (K, P_actor), (K, P_actor), (K, P_others).
+            flat_t = torch.cat([g.reshape(k, -1) for g in task_grads[: len(actor)]], dim=1)
+            flat_o = torch.cat([g.reshape(k, -1) for g in task_grads[len(actor):]], dim=1)
+            pieces = [flat_t, flat_o]
+            if div_grads is not None:
+                pieces.append(torch.cat([g.reshape(k, -1) for g in div_grads], dim=1))
+            sizes = [p.shape[1] for p in pieces]
+            # Fusion is non-linear: average g_t and g_d across learners first.
+            flat = self._average_across_learners(torch.cat(pieces, dim=1))
+            pieces = list(torch.split(flat, sizes, dim=1))
+            flat_t, flat_o = pieces[0], pieces[1]
+            if div_grads is not None:
+                flat_d = pieces[2]
+                fused = objectives.fuse_gradients(flat_t, flat_d)  # Eq. 20, per member
+                similarity = objectives.cosine_similarity(flat_t, flat_d)
+            else:
+                fused = flat_t
+                similarity = torch.zeros(k, device=flat_t.device)
+            self._depo_similarity[module_id] = self._depo_similarity.get(module_id, 0.0) + similarity.detach()
+
+            member_grads = torch.cat([fused, flat_o], dim=1)
+            if config.grad_clip is not None:
+                # Clip each member's whole gradient to global norm grad_clip on its own.
+                norms = member_grads.norm(dim=1, keepdim=True)
+                member_grads = member_grads * torch.clamp(config.grad_clip / (norms + 1e-6), max=1.0)
+            params = actor + others
+            offset = 0
+            for p in params:
+                n = p[0].numel()
+                grads[self.get_param_ref(p)] = member_grads[:, offset: offset + n].reshape(p.shape)
+                offset += n
+        return grads
+
+    @override(TorchLearner)
+    def postprocess_gradients_for_module(self, *, module_id, config=None, module_gradients_dict):
+        # Per-member clipping already happened in `compute_gradients`.
+        return module_gradients_dict
+
+    @override(DEPOLearner)
+    def before_gradient_based_update(self, *, timesteps: Dict[str, Any]) -> None:
+        super().before_gradient_based_update(timesteps=timesteps)
+        self._depo_metric_sums.clear()
+        self._depo_num_minibatches.clear()
+        self._depo_similarity.clear()
+
+    @override(DEPOLearner)
+    def after_gradient_based_update(self, *, timesteps: Dict[str, Any]) -> None:
+        super().after_gradient_based_update(timesteps=timesteps)
+        for module_id in list(self._depo_metric_sums):
+            module = self.module[module_id].unwrapped()
+            config = self.config.get_config_for_module(module_id)
+            n = self._depo_num_minibatches[module_id]
+            sums = torch.cat([self._depo_metric_sums[module_id], self._depo_similarity[module_id][None]])
+            means = self._average_across_learners(sums / n)  # (num metrics, K)
+            kl = means[LEARNER_METRICS.index(KL)]
+            # PPO's adaptive KL rule, per member.
+            coeffs = self.depo_kl_coeffs[module_id]
+            coeffs.data *= torch.where(
+                kl > 2.0 * config.kl_target,
+                torch.full_like(coeffs, 1.5),
+                torch.where(kl < 0.5 * config.kl_target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)),
+            )
+            # Delayed-update targets, Eq. 21, once per iteration.
+            if config.use_diversity and config.use_delayed_update:
+                objectives.polyak_update(
+                    module.target_actor.parameters(), module.actor.parameters(), config.tau
+                )
+            values = means.cpu().numpy()
+            logged = {}
+            for m, name in enumerate(LEARNER_METRICS):
+                for k in range(module.num_members):
+                    logged[member_key(k, name)] = float(values[m, k])
+            for k, c in enumerate(coeffs.detach().cpu().numpy()):
+                logged[member_key(k, KL_COEFF)] = float(c)
+            logged[DIVERSITY_REWARD_MEAN] = float(values[LEARNER_METRICS.index(DIVERSITY_REWARD_MEAN)].mean())
+            self.metrics.log_dict(logged, key=module_id, window=1)

@@ -1,0 +1,191 @@
+"""DEPO's RLModule: K members (actor, critic, DVN, delayed target) batched in one module.
+
+One RLModule (module id ``default_policy``) holds the whole ensemble so that all
+K members are computed with one batched matmul per layer (`EnsembleMLP`).
+
+Acting (see `policy_mode`):
+- ``None`` (training, the default for exploration): row j of a batch, i.e.
+  vector sub-env j of an env runner, is driven by member ``j mod K`` alone, so
+  every member explores its own env copies (Sec. 3.2). The behaviour member's
+  index is returned as the extra column ``MEMBER_INDEX_COLUMN``.
+- ``"ensemble"`` (the default for inference): Eq. 6, the average of the
+  members' actions. Exploring, that average of K independent Gaussian samples is
+  itself the Gaussian ``N(mean_k mu_k, sum_k sigma_k^2 / K^2)``; deterministic,
+  it is the average of the means.
+- an int k: member k alone.
+"""
+
+import copy
+from typing import Any, Dict, List, Optional, Union
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.rl_module.apis import InferenceOnlyAPI, ValueFunctionAPI
+from ray.rllib.core.rl_module.rl_module import RLModule
+from ray.rllib.core.rl_module.torch import TorchRLModule
+from ray.rllib.utils.annotations import override
+
+from rllib_depo.torch.ensemble_mlp import EnsembleMLP
+
+# Extra column written at sampling time: the index of the behaviour member.
+MEMBER_INDEX_COLUMN = "depo_member_index"
+# Keys of `forward_train`'s output.
+MEANS = "depo_means"
+LOG_STD = "depo_log_std"
+DVN_VALUES = "depo_dvn_values"
+
+ENSEMBLE = "ensemble"
+
+
+def check_spaces(observation_space: gym.Space, action_space: gym.Space) -> None:
+    """Raises a ValueError naming the space if DEPO cannot handle it."""
+    if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
+        raise ValueError(
+            f"DEPO needs a 1-D continuous (Box) action space; got {action_space}. "
+            "Its diversity reward (Eq. 19) is the distance between Gaussian action "
+            "means, which a discrete or nested action space does not have. Use a "
+            "continuous-control env (e.g. Hopper-v5) or RLlib's PPO."
+        )
+    if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 1:
+        raise ValueError(
+            f"DEPO's MLP members need a flat 1-D Box observation space; got "
+            f"{observation_space}. Flatten the observations with a gymnasium wrapper "
+            "(gymnasium.wrappers.FlattenObservation) first."
+        )
+
+
+class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
+    """K heterogeneous Gaussian policies with their own critics and DVNs.
+
+    model_config keys: ``num_policies`` (K), ``fcnet_hiddens`` and
+    ``fcnet_activation`` (RLlib's keys; DEPO defaults to the paper's 256x256
+    ReLU), ``initial_log_std`` (0.0).
+    """
+
+    @override(RLModule)
+    def setup(self):
+        check_spaces(self.observation_space, self.action_space)
+        cfg = self.model_config or {}
+        self.num_members = int(cfg.get("num_policies", 5))
+        if self.num_members < 1:
+            raise ValueError(f"num_policies={self.num_members} must be >= 1.")
+        hiddens = list(cfg.get("fcnet_hiddens", [256, 256]))
+        activation = cfg.get("fcnet_activation", "relu")
+        obs_dim = int(np.prod(self.observation_space.shape))
+        act_dim = int(np.prod(self.action_space.shape))
+        k = self.num_members
+
+        # Actor: Gaussian mean net + state-independent log-std per member.
+        self.actor = EnsembleMLP(k, obs_dim, hiddens, act_dim, activation)
+        self.log_std = nn.Parameter(torch.full((k, act_dim), float(cfg.get("initial_log_std", 0.0))))
+        # Critic k estimates v_{pi_k} (Eq. 2); kept on env runners for Voting.
+        self.critic = EnsembleMLP(k, obs_dim, hiddens, 1, activation)
+        # Learner only: Diversity Value Network (Sec. 3.5) and delayed-update
+        # target actors (Eq. 21). Removed from inference-only modules.
+        self.dvn = EnsembleMLP(k, obs_dim, hiddens, 1, activation)
+        self.target_actor = copy.deepcopy(self.actor)
+        for p in self.target_actor.parameters():
+            p.requires_grad_(False)
+        # How this module acts; see the module docstring. Not part of the state.
+        self.policy_mode: Optional[Union[str, int]] = None
+
+    @override(InferenceOnlyAPI)
+    def get_non_inference_attributes(self) -> List[str]:
+        return ["dvn", "target_actor"]
+
+    # ---- acting -------------------------------------------------------------
+
+    def set_policy_mode(self, mode: Optional[Union[str, int]]) -> None:
+        """``None`` (members route by row), ``"ensemble"`` (Eq. 6) or a member index."""
+        if mode not in (None, ENSEMBLE) and not (
+            isinstance(mode, (int, np.integer)) and 0 <= int(mode) < self.num_members
+        ):
+            raise ValueError(
+                f"policy mode {mode!r} is not None, {ENSEMBLE!r} or a member index in "
+                f"[0, {self.num_members})."
+            )
+        self.policy_mode = None if mode is None else (mode if mode == ENSEMBLE else int(mode))
+
+    def actor_means(self, obs: torch.Tensor, target: bool = False) -> torch.Tensor:
+        """``(B, D)`` observations to ``(K, B, A)`` action means of all members."""
+        net = self.target_actor if target else self.actor
+        return net(obs.float())
+
+    def critic_values(self, obs: torch.Tensor) -> torch.Tensor:
+        """``(B, D)`` or ``(K, B, D)`` to ``(K, B)`` values of all K critics."""
+        return self.critic(obs.float()).squeeze(-1)
+
+    def dvn_values(self, obs: torch.Tensor) -> torch.Tensor:
+        """``(B, D)`` to ``(K, B)`` diversity values of all K DVNs."""
+        return self.dvn(obs.float()).squeeze(-1)
+
+    def _act(self, obs: torch.Tensor, mode) -> Dict[str, torch.Tensor]:
+        obs = obs.float()
+        b = obs.shape[0]
+        k = self.num_members
+        if mode is None:
+            member = torch.arange(b, device=obs.device) % k
+            if b % k == 0:
+                # Rows j, j+K, j+2K, ... belong to member j: one slice per member.
+                x = obs.reshape(b // k, k, -1).transpose(0, 1)
+                mean = self.actor(x).transpose(0, 1).reshape(b, -1)
+            else:
+                mean = self.actor(obs)[member, torch.arange(b, device=obs.device)]
+            log_std = self.log_std[member]
+        elif mode == ENSEMBLE:
+            # Eq. 6: average of K independent Gaussian samples.
+            mean = self.actor(obs).mean(dim=0)
+            var = torch.exp(2.0 * self.log_std).sum(dim=0) / (k * k)
+            log_std = (0.5 * torch.log(var)).expand_as(mean)
+            member = torch.full((b,), -1, dtype=torch.long, device=obs.device)
+        else:
+            mean = self.actor(obs)[mode]
+            log_std = self.log_std[mode].expand_as(mean)
+            member = torch.full((b,), mode, dtype=torch.long, device=obs.device)
+        return {
+            Columns.ACTION_DIST_INPUTS: torch.cat([mean, log_std], dim=-1),
+            MEMBER_INDEX_COLUMN: member,
+        }
+
+    @override(TorchRLModule)
+    def _forward_exploration(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
+        with torch.no_grad():
+            return self._act(batch[Columns.OBS], self.policy_mode)
+
+    @override(TorchRLModule)
+    def _forward_inference(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
+        with torch.no_grad():
+            mode = ENSEMBLE if self.policy_mode is None else self.policy_mode
+            return self._act(batch[Columns.OBS], mode)
+
+    @override(RLModule)
+    def _forward(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
+        return self._act(batch[Columns.OBS], ENSEMBLE if self.policy_mode is None else self.policy_mode)
+
+    @override(RLModule)
+    def _forward_train(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
+        """All K actors and DVNs on every row of the (shared) batch."""
+        obs = batch[Columns.OBS].float()
+        return {
+            MEANS: self.actor(obs),
+            LOG_STD: self.log_std,
+            DVN_VALUES: self.dvn(obs).squeeze(-1),
+        }
+
+    # ---- ValueFunctionAPI -----------------------------------------------------
+
+    @override(ValueFunctionAPI)
+    def compute_values(self, batch: Dict[str, Any], embeddings: Optional[Any] = None) -> torch.Tensor:
+        """Behaviour-critic values: row i valued by the critic of the member that
+        collected it (``MEMBER_INDEX_COLUMN``); without that column, the mean of
+        all critics."""
+        values = self.critic_values(batch[Columns.OBS])
+        member = batch.get(MEMBER_INDEX_COLUMN)
+        if member is None:
+            return values.mean(dim=0)
+        member = torch.as_tensor(member, device=values.device).long()
+        return values[member, torch.arange(values.shape[1], device=values.device)]
