@@ -59,6 +59,8 @@ MEAN_RATIO = "mean_ratio"
 DIVERSITY_REWARD_MEAN = "diversity_reward_mean"
 OBJECTIVE_SIMILARITY = "objective_similarity"
 KL_COEFF = "kl_coeff"
+# Minibatch updates skipped this iteration because a gradient was not finite.
+SKIPPED_UPDATES = "num_skipped_updates"
 # Order of the per-member statistics the learner accumulates per minibatch.
 LEARNER_METRICS = [
     TASK_LOSS,

@@ -6,9 +6,12 @@ implements. The RLlib learner, connector and module call these functions; the
 tests check them against independent numpy references.
 """
 
+import math
 from typing import Iterable
 
 import torch
+
+_LOG_2PI = math.log(2.0 * math.pi)
 
 # Below this norm a gradient (or the sum of two unit vectors) counts as zero and
 # Eq. 20 falls back to the task gradient.
@@ -68,7 +71,8 @@ def fuse_gradients(task_grad: torch.Tensor, div_grad: torch.Tensor) -> torch.Ten
 
     The result has a non-negative dot product with both gradients and is never
     longer than ``g_t . d <= ||g_t||``. Where d is undefined (g_t or g_d zero,
-    or the two exactly opposite) the task gradient is returned unchanged.
+    or the two opposite, ``||Z(g_t) + Z(g_d)|| <= 1e-6``) the task gradient is
+    returned unchanged; in that fallback the dot product with g_d is negative.
 
     Args:
         task_grad: ``(..., P)`` flattened task gradient g_t.
@@ -99,8 +103,10 @@ def fuse_gradients(task_grad: torch.Tensor, div_grad: torch.Tensor) -> torch.Ten
 
 def cosine_similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Objective similarity cos<g_t, g_d> of Sec. 4.3 / Fig. 5 over the last dim (0 if either is 0)."""
-    denom = (a.norm(dim=-1) * b.norm(dim=-1)).clamp_min(_FUSION_EPS)
-    return (a * b).sum(dim=-1) / denom
+    norm_a = a.norm(dim=-1)
+    norm_b = b.norm(dim=-1)
+    cos = (a * b).sum(dim=-1) / (norm_a.clamp_min(_FUSION_EPS) * norm_b.clamp_min(_FUSION_EPS))
+    return torch.where((norm_a <= _FUSION_EPS) | (norm_b <= _FUSION_EPS), torch.zeros_like(cos), cos)
 
 
 @torch.no_grad()
@@ -126,7 +132,7 @@ def ensemble_average(actions: torch.Tensor, dim: int = 0) -> torch.Tensor:
 def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
     """log pi(a|s) of a diagonal Gaussian, summed over the last (action) dim."""
     z = (actions - mean) * torch.exp(-log_std)
-    return (-0.5 * z.pow(2) - log_std - 0.5 * torch.log(torch.tensor(2.0 * torch.pi))).sum(-1)
+    return (-0.5 * z.pow(2) - log_std - 0.5 * _LOG_2PI).sum(-1)
 
 
 def gaussian_kl(
@@ -140,7 +146,7 @@ def gaussian_kl(
 
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
     """Entropy of a diagonal Gaussian, summed over the last dim."""
-    return (log_std + 0.5 * (1.0 + torch.log(torch.tensor(2.0 * torch.pi)))).sum(-1)
+    return (log_std + 0.5 * (1.0 + _LOG_2PI)).sum(-1)
 
 
 def reverse_discounted_scan(x: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
@@ -148,6 +154,8 @@ def reverse_discounted_scan(x: torch.Tensor, coeffs: torch.Tensor) -> torch.Tens
 
     A log-depth (Hillis-Steele) scan of affine maps: ``ceil(log2 T)`` vector
     steps instead of a Python loop over T time steps. Exact up to float rounding.
+    ``coeffs`` broadcasts against ``x`` by torch's trailing-dim rule: for
+    ``x`` of shape ``(T, K)`` pass per-row coefficients as ``(T, 1)``.
     """
     y = x.clone()
     c = coeffs.expand_as(x).clone()
