@@ -1,0 +1,156 @@
+"""DEPOTorchRLModule: shapes, routing of sub-envs to members, independence, aggregation."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from conftest import numpy_member_forward
+
+from ray.rllib.core.columns import Columns
+from rllib_depo.torch.depo_torch_rl_module import (
+    DVN_VALUES,
+    LOG_STD,
+    MEANS,
+    MEMBER_INDEX_COLUMN,
+    DEPOTorchRLModule,
+)
+
+OBS = gym.spaces.Box(-10.0, 10.0, (4,), np.float32)
+ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+def make_module(k=3, inference_only=False, **model_config):
+    torch.manual_seed(0)
+    cfg = {"num_policies": k, "fcnet_hiddens": [16, 8], "fcnet_activation": "tanh", **model_config}
+    module = DEPOTorchRLModule(
+        observation_space=OBS, action_space=ACT, inference_only=inference_only, model_config=cfg
+    )
+    with torch.no_grad():  # distinct log-stds so that routing mistakes show in them too
+        module.log_std.copy_(torch.linspace(-1.0, 0.5, k * 2).reshape(k, 2))
+    return module
+
+
+def obs_batch(b, seed=1):
+    return torch.as_tensor(np.random.default_rng(seed).normal(size=(b, 4)), dtype=torch.float32)
+
+
+def test_shapes_and_honoured_model_config():
+    m = make_module(k=3)
+    obs = obs_batch(6)
+    out = m.forward_exploration({Columns.OBS: obs})
+    assert out[Columns.ACTION_DIST_INPUTS].shape == (6, 4)
+    assert out[MEMBER_INDEX_COLUMN].tolist() == [0, 1, 2, 0, 1, 2]
+    train = m.forward_train({Columns.OBS: obs})
+    assert train[MEANS].shape == (3, 6, 2)
+    assert train[LOG_STD].shape == (3, 2)
+    assert train[DVN_VALUES].shape == (3, 6)
+    assert m.compute_values({Columns.OBS: obs, MEMBER_INDEX_COLUMN: out[MEMBER_INDEX_COLUMN]}).shape == (6,)
+    # fcnet_hiddens [16, 8] and tanh, as configured.
+    shapes = [tuple(p.shape) for n, p in m.actor.named_parameters() if n.endswith("weight")]
+    assert shapes == [(3, 4, 16), (3, 16, 8), (3, 8, 2)]
+    assert isinstance(m.actor.net[1], torch.nn.Tanh)
+
+
+@pytest.mark.parametrize("b", [6, 12, 5, 7])
+def test_sub_env_j_is_driven_by_member_j_mod_k(b):
+    m = make_module(k=3)
+    obs = obs_batch(b)
+    out = m.forward_exploration({Columns.OBS: obs})
+    dist = out[Columns.ACTION_DIST_INPUTS].numpy()
+    for j in range(b):
+        k = j % 3
+        mean_ref = numpy_member_forward(m.actor, k, obs[j : j + 1].numpy(), "tanh")[0]
+        np.testing.assert_allclose(dist[j, :2], mean_ref, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(dist[j, 2:], m.log_std[k].detach().numpy(), rtol=1e-6)
+        assert out[MEMBER_INDEX_COLUMN][j].item() == k
+
+
+def test_ensemble_inference_is_the_eq6_average_and_member_mode_acts_alone():
+    m = make_module(k=3)
+    obs = obs_batch(5)
+    refs = np.stack([numpy_member_forward(m.actor, k, obs.numpy(), "tanh") for k in range(3)])
+    inf = m.forward_inference({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS].numpy()
+    np.testing.assert_allclose(inf[:, :2], refs.mean(0), rtol=1e-5, atol=1e-6)
+    # Exploring, the average of K independent Gaussian samples has variance sum(s^2)/K^2.
+    m.set_policy_mode("ensemble")
+    exp = m.forward_exploration({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS].numpy()
+    std = np.exp(m.log_std.detach().numpy())
+    np.testing.assert_allclose(np.exp(exp[0, 2:]), np.sqrt((std**2).sum(0)) / 3, rtol=1e-5)
+    m.set_policy_mode(2)
+    for fwd in (m.forward_inference, m.forward_exploration):
+        out = fwd({Columns.OBS: obs})
+        np.testing.assert_allclose(out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2], refs[2], rtol=1e-5, atol=1e-6)
+        assert set(out[MEMBER_INDEX_COLUMN].tolist()) == {2}
+
+
+def test_sampled_ensemble_action_distribution_matches_averaged_member_samples():
+    m = make_module(k=3)
+    m.set_policy_mode("ensemble")
+    obs = obs_batch(1).expand(20000, 4)
+    dist_in = m.forward_exploration({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS]
+    mean, log_std = dist_in.chunk(2, -1)
+    ens = (mean + torch.exp(log_std) * torch.randn_like(mean)).numpy()
+    # Reference: draw from each member, then average (Eq. 6).
+    means = np.stack([numpy_member_forward(m.actor, k, obs[:1].numpy(), "tanh")[0] for k in range(3)])
+    std = np.exp(m.log_std.detach().numpy())
+    rng = np.random.default_rng(0)
+    ref = (means[None] + std[None] * rng.normal(size=(20000, 3, 2))).mean(1)
+    np.testing.assert_allclose(ens.mean(0), ref.mean(0), atol=0.02)
+    np.testing.assert_allclose(ens.std(0), ref.std(0), rtol=0.05)
+
+
+def test_one_members_loss_leaves_every_other_member_at_zero_gradient():
+    m = make_module(k=4)
+    obs = obs_batch(10)
+    out = m.forward_train({Columns.OBS: obs})
+    loss = out[MEANS][1].pow(2).sum() + out[LOG_STD][1].sum() + out[DVN_VALUES][1].sum()
+    loss = loss + m.critic_values(obs)[1].sum()
+    loss.backward()
+    for name, p in m.named_parameters():
+        if p.grad is None:
+            assert name.startswith("target_actor")
+            continue
+        for k in range(4):
+            if k == 1:
+                assert p.grad[k].abs().sum() > 0, name
+            else:
+                assert torch.all(p.grad[k] == 0), (name, k)
+
+
+def test_members_start_with_different_weights_and_targets_start_as_copies():
+    m = make_module(k=5)
+    for name, p in m.named_parameters():
+        if name == "log_std":
+            continue
+        flat = p.detach().reshape(5, -1)
+        for i in range(5):
+            for j in range(i + 1, 5):
+                assert not torch.equal(flat[i], flat[j]), name
+    for p, t in zip(m.actor.parameters(), m.target_actor.parameters()):
+        assert torch.equal(p, t) and not t.requires_grad
+
+
+def test_inference_only_module_drops_learner_parts():
+    full = make_module(k=2)
+    light = make_module(k=2, inference_only=True)
+    assert not hasattr(light, "dvn") and not hasattr(light, "target_actor")
+    state = full.get_state(inference_only=True)
+    assert not any(k.startswith(("dvn", "target_actor")) for k in state)
+    light.set_state(state)
+    obs = obs_batch(4)
+    a = full.forward_exploration({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS]
+    b = light.forward_exploration({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS]
+    assert torch.equal(a, b)
+
+
+def test_unsupported_spaces_and_modes_are_rejected_with_a_reason():
+    with pytest.raises(ValueError, match="continuous"):
+        DEPOTorchRLModule(observation_space=OBS, action_space=gym.spaces.Discrete(3), model_config={})
+    with pytest.raises(ValueError, match="flat 1-D Box observation"):
+        DEPOTorchRLModule(
+            observation_space=gym.spaces.Box(0, 1, (3, 3)), action_space=ACT, model_config={}
+        )
+    m = make_module(k=3)
+    for bad in (3, -1, "median?"):
+        with pytest.raises(ValueError, match="policy mode"):
+            m.set_policy_mode(bad)
