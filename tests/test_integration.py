@@ -1,0 +1,211 @@
+"""End to end on Ray: training on Hopper-v5, metrics, checkpoints, Tune, several learners."""
+
+import copy
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
+from ray.rllib.utils.numpy import convert_to_numpy
+from rllib_depo import DEPO, DEPOConfig
+from rllib_depo.callbacks import unwrap_module
+from rllib_depo.depo import (
+    DIVERSITY_REWARD_MEAN,
+    ENSEMBLE_EVAL,
+    EPISODE_RETURN_MEAN,
+    MEMBER_LEARNER_METRICS,
+    NUM_ENV_STEPS_SAMPLED_MEMBER,
+    member_key,
+)
+from rllib_depo.depo_advantages import DIV_ADVANTAGES, DIV_VALUE_TARGETS
+from rllib_depo.depo_learner import KL_COEFFS_STATE_KEY
+
+K = 3
+
+
+def hopper_config(num_env_runners=0, **training):
+    kw = dict(num_policies=K, train_batch_size=600, minibatch_size=300, num_epochs=2)
+    kw.update(training)
+    return (
+        DEPOConfig()
+        .environment("Hopper-v5")
+        .env_runners(num_env_runners=num_env_runners)
+        .training(**kw)
+        .rl_module(model_config={"fcnet_hiddens": [64, 64]})
+        .debugging(seed=0)
+    )
+
+
+def finite(x):
+    return isinstance(x, (int, float, np.floating, np.integer)) and math.isfinite(float(x))
+
+
+def check_result(result, k=K, evaluated=False):
+    runners = result["env_runners"]
+    assert finite(runners[EPISODE_RETURN_MEAN])
+    for m in range(k):
+        assert finite(runners[member_key(m, EPISODE_RETURN_MEAN)]), m
+        assert runners[member_key(m, NUM_ENV_STEPS_SAMPLED_MEMBER)] > 0
+    learner = result["learners"][DEFAULT_MODULE_ID]
+    for m in range(k):
+        for name in MEMBER_LEARNER_METRICS:
+            assert finite(learner[member_key(m, name)]), member_key(m, name)
+    assert finite(learner[DIVERSITY_REWARD_MEAN]) and learner[DIVERSITY_REWARD_MEAN] >= 0
+    if evaluated:
+        ev = result["evaluation"]
+        for name in [ENSEMBLE_EVAL] + [f"member_{m}" for m in range(k)]:
+            assert finite(ev[name][EPISODE_RETURN_MEAN]), name
+        assert ev["env_runners"][EPISODE_RETURN_MEAN] == ev[ENSEMBLE_EVAL][EPISODE_RETURN_MEAN]
+
+
+@pytest.mark.parametrize("num_env_runners", [0, 1])
+def test_two_iterations_report_every_metric(ray_session, num_env_runners):
+    config = hopper_config(num_env_runners).evaluation(
+        evaluation_interval=2, evaluation_duration=2, evaluation_num_env_runners=0
+    )
+    algo = config.build_algo()
+    try:
+        check_result(algo.train())
+        check_result(algo.train(), evaluated=True)
+        # algo.evaluate() on demand, and the training routing is restored afterwards.
+        ev = algo.evaluate()
+        assert finite(ev[ENSEMBLE_EVAL][EPISODE_RETURN_MEAN])
+        assert unwrap_module(algo.env_runner.module).policy_mode is None
+    finally:
+        algo.stop()
+
+
+def learner_state(algo):
+    return algo.learner_group.get_state()["learner"]
+
+
+def assert_states_equal(a, b):
+    ma, mb = a["rl_module"][DEFAULT_MODULE_ID], b["rl_module"][DEFAULT_MODULE_ID]
+    assert set(ma) == set(mb) and any(k.startswith("target_actor") for k in ma)
+    for key in ma:
+        np.testing.assert_array_equal(ma[key], mb[key], err_msg=key)
+    flat_a = [x for x in _flatten(a["optimizer"])]
+    flat_b = [x for x in _flatten(b["optimizer"])]
+    assert len(flat_a) == len(flat_b) > 10
+    for x, y in zip(flat_a, flat_b):
+        if x.dtype.kind in "fiub":
+            np.testing.assert_array_equal(x, y)
+        else:
+            assert x.tolist() == y.tolist()
+    np.testing.assert_array_equal(a[KL_COEFFS_STATE_KEY][DEFAULT_MODULE_ID], b[KL_COEFFS_STATE_KEY][DEFAULT_MODULE_ID])
+
+
+def _flatten(obj):
+    if isinstance(obj, dict):
+        for key in sorted(obj, key=str):
+            yield from _flatten(obj[key])
+    elif isinstance(obj, (list, tuple)):
+        for x in obj:
+            yield from _flatten(x)
+    else:
+        yield np.asarray(obj)
+
+
+def test_checkpoint_round_trip_restores_everything(ray_session, tmp_path):
+    algo = hopper_config(1).build_algo()
+    try:
+        algo.train()
+        algo.train()
+        state = learner_state(algo)
+        # The KL coefficients moved away from their start, so restoring them is tested.
+        assert not np.all(state[KL_COEFFS_STATE_KEY][DEFAULT_MODULE_ID] == 1.0)
+        algo.save_to_path(str(tmp_path))
+    finally:
+        algo.stop()
+    restored = DEPO.from_checkpoint(str(tmp_path))
+    try:
+        assert_states_equal(state, learner_state(restored))
+        # Env runners act with the restored weights.
+        runner_state = restored.env_runner_group.foreach_env_runner(
+            lambda r: r.module.get_state(), local_env_runner=False
+        )[0]
+        for key, value in runner_state.items():
+            np.testing.assert_array_equal(value, state["rl_module"][DEFAULT_MODULE_ID][key])
+        check_result(restored.train())
+    finally:
+        restored.stop()
+
+
+def test_tune_knows_depo_by_name_and_by_class(ray_session, tmp_path):
+    from ray import tune
+
+    config = hopper_config(0, train_batch_size=300, minibatch_size=300, num_epochs=1)
+    analysis = tune.run(
+        "DEPO", config=config.to_dict(), stop={"training_iteration": 1}, storage_path=str(tmp_path), verbose=0
+    )
+    assert analysis.trials[0].status == "TERMINATED"
+    assert finite(analysis.trials[0].last_result["env_runners"][EPISODE_RETURN_MEAN])
+    results = tune.Tuner(
+        DEPO,
+        param_space=config,
+        run_config=tune.RunConfig(stop={"training_iteration": 1}, storage_path=str(tmp_path), verbose=0),
+    ).fit()
+    assert results.num_errors == 0
+
+
+def _fixed_batch(config):
+    """A connector-made shared batch D and a second shard D' with other advantages but
+    the same rows, masks and member counts (so mean over D u D' = average of the two)."""
+    learner = config.copy(copy_frozen=False).learners(num_learners=0).build_learner(env=gym.make("Hopper-v5"))
+    runner = SingleAgentEnvRunner(config=config)
+    runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
+    episodes = runner.sample(num_timesteps=config.train_batch_size)
+    cols = learner._learner_connector(rl_module=learner.module, episodes=episodes, batch={}, shared_data={})
+    d1 = {k: convert_to_numpy(v) for k, v in cols[DEFAULT_MODULE_ID].items()}
+    d2 = copy.deepcopy(d1)
+    d2["advantages"] = -0.5 * d1["advantages"][::-1].copy()
+    d2[DIV_ADVANTAGES] = 2.0 * d1[DIV_ADVANTAGES][::-1].copy()
+    d2["value_targets"] = d1["value_targets"] + 1.0
+    d2[DIV_VALUE_TARGETS] = d1[DIV_VALUE_TARGETS] * 0.5
+    return learner, d1, d2
+
+
+def _mab(cols):
+    n = len(next(iter(cols.values())))
+    return MultiAgentBatch({DEFAULT_MODULE_ID: SampleBatch(cols)}, env_steps=n)
+
+
+def test_two_learners_average_gradients_before_fusion_and_stay_identical(ray_session):
+    config = hopper_config(0, num_epochs=1, shuffle_batch_per_epoch=False)
+    local, d1, d2 = _fixed_batch(config)
+    n = len(d1["advantages"])
+    union = {k: np.concatenate([d1[k], d2[k]]) for k in d1}
+    group = config.copy(copy_frozen=False).learners(num_learners=2).build_learner_group(env=gym.make("Hopper-v5"))
+    try:
+        group.set_state({"learner": local.get_state()})
+        # One learner on D u D' versus two learners on D and D' (one minibatch each).
+        local.update(batch=_mab(union), num_epochs=1, minibatch_size=2 * n, shuffle_batch_per_epoch=False)
+        group.update(batches=[_mab(d1), _mab(d2)], num_epochs=1, minibatch_size=n, shuffle_batch_per_epoch=False)
+        remote = [
+            r.get()
+            for r in group.foreach_learner(
+                lambda l: (convert_to_numpy(l.module[DEFAULT_MODULE_ID].unwrapped().get_state()), convert_to_numpy(l._get_optimizer_state()))
+            )
+        ]
+    finally:
+        group.shutdown()
+    ref_weights = convert_to_numpy(local.module[DEFAULT_MODULE_ID].unwrapped().get_state())
+    ref_adam = list(_flatten(convert_to_numpy(local._get_optimizer_state())))
+    (w0, a0), (w1, a1) = remote
+    for key in ref_weights:
+        np.testing.assert_array_equal(w0[key], w1[key], err_msg=key)  # learners stay identical
+    flat0 = list(_flatten(a0))
+    assert len(flat0) == len(ref_adam)
+    # Adam's first moment after one step is 0.1 * the applied (fused, clipped) gradient.
+    numeric = [(x, y) for x, y in zip(flat0, ref_adam) if x.dtype.kind == "f" and x.size > 1]
+    assert len(numeric) > 10
+    for x, y in numeric:
+        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-9)
+    for key in ref_weights:
+        if not key.startswith("target_actor"):
+            np.testing.assert_allclose(w0[key], ref_weights[key], rtol=0, atol=2.5e-4, err_msg=key)
