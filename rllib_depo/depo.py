@@ -123,6 +123,10 @@ class DEPOConfig(PPOConfig):
         self.kl_coeff = 1.0
         self.kl_target = 0.01
         self.grad_clip = 10.0
+        # RLlib 2.61 clamps the squared value error itself (not the value change,
+        # as the paper's RLlib did): at MuJoCo return scales that zeroes the
+        # critic's gradient on most rows. Off by default; give PPO baselines the same.
+        self.vf_clip_param = float("inf")
         self.train_batch_size = 10000
         self.minibatch_size = 1024
         self.num_epochs = 20

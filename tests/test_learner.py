@@ -194,3 +194,20 @@ def test_actor_gradient_is_the_eq20_fusion_of_task_and_diversity_gradients(setup
         assert cos > 0.9999, (k, cos)  # same direction; length may be clipped
         assert np.linalg.norm(fused[k]) <= np.linalg.norm(ref) * (1 + 1e-4)
         assert fused[k] @ g_t[k] >= 0 and fused[k] @ g_d[k] >= 0
+
+
+def test_identical_members_stay_identical_through_updates():
+    """Same weights + same shared batch => same updates: no member reads another's
+    gradient memory (a strided gradient once made fused Adam do exactly that)."""
+    # Critics on the shared batch too, so that per-member clipping sees equal norms.
+    cfg, learner, runner, _ = build(k=3, batch=300, use_diversity=False, critic_on_shared_batch=True)
+    module = module_of(learner)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(p[0:1].expand_as(p))
+    runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
+    for _ in range(2):
+        learner.update(episodes=runner.sample(num_timesteps=300), num_epochs=2, minibatch_size=150)
+    for name, p in module.actor.named_parameters():
+        for k in range(1, 3):
+            torch.testing.assert_close(p[k], p[0], rtol=0, atol=0, msg=name)

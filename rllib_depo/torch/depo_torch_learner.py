@@ -243,7 +243,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             offset = 0
             for p in params:
                 n = p[0].numel()
-                grads[self.get_param_ref(p)] = member_grads[:, offset: offset + n].reshape(p.shape)
+                # Contiguous: a strided view here is read as flat memory by fused Adam.
+                grads[self.get_param_ref(p)] = member_grads[:, offset: offset + n].reshape(p.shape).contiguous()
                 offset += n
         return grads
 
