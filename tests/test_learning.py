@@ -1,0 +1,63 @@
+"""DEPO learns: InvertedPendulum-v5 within 60k env steps (about a minute here).
+
+Threshold: the Eq. 6 ensemble's deterministic evaluation return reaches 500
+(the maximum is 1000). The same check shows the threshold means something: the
+untrained ensemble and the trained one with its action means sign-flipped both
+score far below it.
+"""
+
+import torch
+
+from rllib_depo import DEPOConfig
+from rllib_depo.callbacks import unwrap_module
+from rllib_depo.depo import ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
+
+THRESHOLD = 500.0
+MAX_ITERATIONS = 30  # x 2000 env steps
+
+
+def ensemble_return(algo):
+    return algo.evaluate()[ENSEMBLE_EVAL][EPISODE_RETURN_MEAN]
+
+
+def test_depo_ensemble_learns_inverted_pendulum(ray_session):
+    config = (
+        DEPOConfig()
+        .environment("InvertedPendulum-v5")
+        .env_runners(num_env_runners=0)
+        .training(num_policies=5, train_batch_size=2000, minibatch_size=128, num_epochs=10, lr=3e-4, lambda_=0.95)
+        .rl_module(model_config={"fcnet_hiddens": [64, 64]})
+        .evaluation(evaluation_duration=5, evaluation_num_env_runners=0)
+        .debugging(seed=0)
+    )
+    algo = config.build_algo()
+    try:
+        untrained = ensemble_return(algo)
+        assert untrained < THRESHOLD / 10
+        history = []
+        for i in range(MAX_ITERATIONS):
+            algo.train()
+            if (i + 1) % 5 == 0:
+                history.append(ensemble_return(algo))
+                if history[-1] >= THRESHOLD:
+                    break
+        print(f"untrained {untrained:.1f}; ensemble returns every 5 iterations: {history}")
+        assert history[-1] >= THRESHOLD, history
+
+        # Sign-flip the trained members' action means on the evaluation env
+        # runners (weights are not re-sent: the learner's version did not change).
+        def flip(env_runner):
+            last = [m for m in unwrap_module(env_runner.module).actor.net if hasattr(m, "weight")][-1]
+            with torch.no_grad():
+                last.weight.neg_()
+                last.bias.neg_()
+
+        if algo.eval_env_runner_group is None:  # evaluate() then uses the training runner
+            flip(algo.env_runner)
+        else:
+            algo.eval_env_runner_group.foreach_env_runner(flip)
+        flipped = ensemble_return(algo)
+        print(f"sign-flipped {flipped:.1f}")
+        assert flipped < THRESHOLD / 5
+    finally:
+        algo.stop()
