@@ -28,6 +28,7 @@ from typing_extensions import Self
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.ppo.ppo import PPO, PPOConfig
+from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.env.env_context import EnvContext
 from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
@@ -61,6 +62,8 @@ OBJECTIVE_SIMILARITY = "objective_similarity"
 KL_COEFF = "kl_coeff"
 # Minibatch updates skipped this iteration because a gradient was not finite.
 SKIPPED_UPDATES = "num_skipped_updates"
+# The adapted beta of the "extra_loss" / "adaptive_bisector" fusions (Fig. 6 ablations).
+BETA = "beta"
 # Order of the per-member statistics the learner accumulates per minibatch.
 LEARNER_METRICS = [
     TASK_LOSS,
@@ -76,8 +79,12 @@ MEMBER_LEARNER_METRICS = LEARNER_METRICS + [KL_COEFF]
 # result["env_runners"][member_key(k, ...)]
 EPISODE_RETURN_MEAN = "episode_return_mean"
 NUM_ENV_STEPS_SAMPLED_MEMBER = "num_env_steps_sampled"
-# result["evaluation"][ENSEMBLE_EVAL]["episode_return_mean"], and per member_{k}.
+# result["evaluation"][name]["episode_return_mean"] for name in EVAL_AGGREGATIONS
+# and member_{k}. "ensemble" is the Eq. 6 average (aggregation "average").
 ENSEMBLE_EVAL = "ensemble"
+EVAL_AGGREGATIONS = (ENSEMBLE_EVAL, "median", "elite", "voting")
+AGGREGATIONS = ("average", "median", "elite", "voting")
+FUSIONS = ("bisector", "extra_loss", "adaptive_bisector")
 
 
 def member_key(k: int, name: str) -> str:
@@ -116,6 +123,16 @@ class DEPOConfig(PPOConfig):
         self.use_two_side_clip = True
         self.normalize_advantages = True
         self.critic_on_shared_batch = False
+        self.aggregation = "average"
+        # Ablations of Sec. 4.4 (paper defaults).
+        self.use_data_sharing = True
+        self.fusion = "bisector"
+        self.fusion_beta = 0.5
+        self.beta_step = 0.05
+        self.beta_window = 100
+        self.use_bootstrap_masks = False
+        self.bootstrap_mask_prob = 0.5
+        self.use_value_replay = False
         # PPO settings DEPO sets differently (Tables 6, 7).
         self.gamma = 0.99
         self.lambda_ = 1.0
@@ -179,6 +196,15 @@ class DEPOConfig(PPOConfig):
         use_two_side_clip: Optional[bool] = NotProvided,
         normalize_advantages: Optional[bool] = NotProvided,
         critic_on_shared_batch: Optional[bool] = NotProvided,
+        aggregation: Optional[str] = NotProvided,
+        use_data_sharing: Optional[bool] = NotProvided,
+        fusion: Optional[str] = NotProvided,
+        fusion_beta: Optional[float] = NotProvided,
+        beta_step: Optional[float] = NotProvided,
+        beta_window: Optional[int] = NotProvided,
+        use_bootstrap_masks: Optional[bool] = NotProvided,
+        bootstrap_mask_prob: Optional[float] = NotProvided,
+        use_value_replay: Optional[bool] = NotProvided,
         **kwargs,
     ) -> Self:
         """Sets DEPO's training settings (and, through ``**kwargs``, PPO's).
@@ -206,6 +232,30 @@ class DEPOConfig(PPOConfig):
             critic_on_shared_batch: Train critic k on the whole shared batch
                 instead of the rows member k collected (default False: critic k
                 estimates v_{pi_k}, Eq. 2).
+            aggregation: How the deployed (checkpointed) module acts at test time
+                (Eq. 6, Table 3): "average" (default; sampled actions averaged
+                when exploring, means when not), "median" / "elite" (the one
+                member with the median / best latest evaluation return; the
+                average until the first evaluation), "voting" (at each state the
+                member whose critic value is highest). Evaluation reports all.
+            use_data_sharing: Train every member on the shared batch (default).
+                False ("w/o Sharing", Fig. 6): each member's actor and DVN losses
+                use only the rows it collected.
+            fusion: How g_t and g_d combine: "bisector" (Eq. 20, default),
+                "extra_loss" (g_t + beta g_d, Hong et al. 2018) or
+                "adaptive_bisector" ((1-beta) Z(g_t) + beta Z(g_d), "w/ Ada. Div.").
+            fusion_beta: Initial beta of the two adaptive fusions (0.5).
+            beta_step: Beta moves by this much per iteration (paper: 0.05): up
+                when a member's diversity is below its mean over the last
+                `beta_window` iterations, down otherwise.
+            beta_window: Iterations in that running mean (paper: 100).
+            use_bootstrap_masks: "w/ Mask" (Table 4, Osband et al. 2016): each
+                member trains on its own random subset of the rows, drawn per
+                iteration with probability `bootstrap_mask_prob` (0.5).
+            bootstrap_mask_prob: Probability that a row is in a member's subset.
+            use_value_replay: "Value Replay" (Sec. 4.4): member k's task
+                advantages come from its own critic on every row (A_{pi_k})
+                instead of the behaviour member's (A_{pi_i}, Eq. 10).
             **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
                 differ from PPO's: ``kl_coeff`` 1.0 (adapted per member against
                 ``kl_target`` 0.01), ``grad_clip`` 10 (applied per member),
@@ -236,6 +286,19 @@ class DEPOConfig(PPOConfig):
             self.normalize_advantages = normalize_advantages
         if critic_on_shared_batch is not NotProvided:
             self.critic_on_shared_batch = critic_on_shared_batch
+        for name, value in (
+            ("aggregation", aggregation),
+            ("use_data_sharing", use_data_sharing),
+            ("fusion", fusion),
+            ("fusion_beta", fusion_beta),
+            ("beta_step", beta_step),
+            ("beta_window", beta_window),
+            ("use_bootstrap_masks", use_bootstrap_masks),
+            ("bootstrap_mask_prob", bootstrap_mask_prob),
+            ("use_value_replay", use_value_replay),
+        ):
+            if value is not NotProvided:
+                setattr(self, name, value)
         return self
 
     @property
@@ -243,6 +306,7 @@ class DEPOConfig(PPOConfig):
     def _model_config_auto_includes(self) -> Dict[str, Any]:
         return super()._model_config_auto_includes | {
             "num_policies": self.num_policies,
+            "aggregation": self.aggregation,
             "fcnet_hiddens": [256, 256],
             "fcnet_activation": "relu",
         }
@@ -292,6 +356,41 @@ class DEPOConfig(PPOConfig):
                     "members' env copies would already overshoot it. Use "
                     "rollout_fragment_length='auto' or a larger train_batch_size."
                 )
+        if self.aggregation not in AGGREGATIONS:
+            self._value_error(
+                f"aggregation={self.aggregation!r} is unknown: use one of {AGGREGATIONS} "
+                "(Eq. 6 and Table 3)."
+            )
+        if self.fusion not in FUSIONS:
+            self._value_error(f"fusion={self.fusion!r} is unknown: use one of {FUSIONS}.")
+        if not self.use_diversity:
+            for name, default in (("fusion", "bisector"), ("use_dvn", True), ("use_delayed_update", True)):
+                if getattr(self, name) != default:
+                    self._value_error(
+                        f"{name}={getattr(self, name)!r} has no effect with use_diversity=False: it "
+                        "configures the diversity regularisation. Turn diversity on or leave "
+                        f"{name} at its default ({default!r})."
+                    )
+        if self.use_bootstrap_masks:
+            if not 0.0 < self.bootstrap_mask_prob <= 1.0:
+                self._value_error(
+                    f"bootstrap_mask_prob={self.bootstrap_mask_prob!r} must lie in (0, 1]: it is "
+                    "the probability that a row is in a member's bootstrap subset."
+                )
+            if not self.use_data_sharing:
+                self._value_error(
+                    "use_bootstrap_masks=True with use_data_sharing=False: the masks draw each "
+                    "member's subset of the shared batch; enable sharing or drop the masks."
+                )
+        if self.use_value_replay and not self.use_data_sharing:
+            self._value_error(
+                "use_value_replay=True with use_data_sharing=False: value replay re-estimates "
+                "advantages of other members' rows, which a member without sharing never sees."
+            )
+        if not (isinstance(self.beta_window, int) and self.beta_window >= 1) or not self.beta_step >= 0:
+            self._value_error(
+                f"beta_window={self.beta_window!r} must be an int >= 1 and beta_step={self.beta_step!r} >= 0."
+            )
         if self.grad_clip is not None and not self.grad_clip > 0:
             self._value_error(f"grad_clip={self.grad_clip!r} must be > 0 or None.")
         if self.framework_str != "torch":
@@ -406,6 +505,7 @@ class DEPO(PPO):
     # ---- evaluation: the Eq. 6 ensemble and every member ---------------------
 
     def _set_eval_policy_mode(self, mode) -> None:
+        """Sets how the evaluation env runners' modules act (None: as configured)."""
         def set_mode(env_runner):
             unwrap_module(env_runner.module).set_policy_mode(mode)
 
@@ -417,24 +517,54 @@ class DEPO(PPO):
 
     @override(Algorithm)
     def evaluate(self, parallel_train_future=None) -> Dict:
-        """Evaluates the ensemble (Eq. 6) and each member under ``evaluation_config``.
+        """Evaluates every member, then every aggregation, under ``evaluation_config``.
 
-        Returns ``{"ensemble": {...}, "member_0": {...}, ..., "env_runners": {...}}``
-        where each value holds RLlib's env-runner metrics of that policy
-        (``episode_return_mean``, ...) and ``env_runners`` repeats the
-        ensemble's, so RLlib-style keys keep working.
+        Members go first; their returns choose the "elite" (best) and "median"
+        members (Table 3), which the module keeps (checkpointed). Returns
+        ``{"member_0": {...}, ..., "ensemble": {...}, "median": {...},
+        "elite": {...}, "voting": {...}, "env_runners": {...}}``, each holding
+        RLlib's env-runner metrics of that policy (``episode_return_mean``, ...);
+        ``env_runners`` repeats the configured aggregation's, so RLlib-style keys
+        (``evaluation/env_runners/episode_return_mean``) keep working.
         """
-        from rllib_depo.torch.depo_torch_rl_module import ENSEMBLE
-
         results: Dict[str, Any] = {}
-        modes: List[Union[str, int]] = [ENSEMBLE] + list(range(self.config.num_policies))
+        k = self.config.num_policies
         try:
-            for mode in modes:
+            for mode in list(range(k)) + list(EVAL_AGGREGATIONS):
+                if mode == "median":
+                    returns = [results[f"member_{m}"].get(EPISODE_RETURN_MEAN, float("nan")) for m in range(k)]
+                    self.set_selected_members(returns)
                 self._set_eval_policy_mode(mode)
                 res = super().evaluate(parallel_train_future=parallel_train_future)
-                name = ENSEMBLE_EVAL if mode == ENSEMBLE else f"member_{mode}"
+                name = mode if isinstance(mode, str) else f"member_{mode}"
                 results[name] = dict(res.get(ENV_RUNNER_RESULTS, {}))
         finally:
             self._set_eval_policy_mode(None)
-        results[ENV_RUNNER_RESULTS] = results[ENSEMBLE_EVAL]
+        configured = ENSEMBLE_EVAL if self.config.aggregation == "average" else self.config.aggregation
+        results[ENV_RUNNER_RESULTS] = results[configured]
         return results
+
+    def set_selected_members(self, member_returns) -> Dict[str, int]:
+        """Chooses the "elite" (best) and "median" members from per-member returns.
+
+        The choice is written into the module on every learner and env runner
+        (buffers ``elite_member`` / ``median_member``), so evaluation, the
+        checkpoint and ``algo.get_module()`` act with it. NaN returns rank last.
+        For even K the median is the lower of the two middle members.
+        """
+        returns = np.asarray(member_returns, dtype=np.float64)
+        if returns.shape != (self.config.num_policies,):
+            raise ValueError(f"need {self.config.num_policies} member returns, got {returns.shape}.")
+        ranked = np.argsort(np.where(np.isnan(returns), -np.inf, returns), kind="stable")
+        elite, median = int(ranked[-1]), int(ranked[(len(ranked) - 1) // 2])
+
+        def select(module_holder):
+            unwrap_module(module_holder).set_selected_members(elite, median)
+
+        self.learner_group.foreach_learner(lambda l: select(l.module[DEFAULT_MODULE_ID].unwrapped()))
+        for group in (self.env_runner_group, self.eval_env_runner_group):
+            if group is not None:
+                group.foreach_env_runner(
+                    lambda r: select(r.module), local_env_runner=group.local_env_runner is not None
+                )
+        return {"elite": elite, "median": median}

@@ -13,6 +13,12 @@ members' episodes (the shared batch, Sec. 3.2), after
 - diversity advantages: GAE over ``r_d^(k)`` with member k's DVN values
   (Sec. 3.5), or the discounted diversity return without DVN; standardised per
   member.
+
+Ablations (Sec. 4.4) change only what they name: without data sharing each
+member's advantages are standardised over its own rows; value replay replaces
+``A_{pi_i}`` by ``A_{pi_k}`` from member k's own critic on every row (an
+``(N, K)`` advantage column); bootstrap masks draw each member's random subset
+of rows (Osband et al. 2016).
 """
 
 from typing import Any, Dict, List, Optional
@@ -31,6 +37,8 @@ from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
 DIV_REWARDS = "depo_div_rewards"
 DIV_ADVANTAGES = "depo_div_advantages"
 DIV_VALUE_TARGETS = "depo_div_value_targets"
+# (N, K) bool: row b is in member k's bootstrap subset ("w/ Mask" ablation).
+BOOTSTRAP_MASK = "depo_bootstrap_mask"
 
 
 class DEPOAdvantages(ConnectorV2):
@@ -47,6 +55,9 @@ class DEPOAdvantages(ConnectorV2):
         use_dvn: bool = True,
         use_delayed_update: bool = True,
         normalize_advantages: bool = True,
+        use_data_sharing: bool = True,
+        use_value_replay: bool = False,
+        bootstrap_mask_prob: float = 0.0,
     ):
         super().__init__(input_observation_space, input_action_space)
         self.gamma = gamma
@@ -55,6 +66,9 @@ class DEPOAdvantages(ConnectorV2):
         self.use_dvn = use_dvn
         self.use_delayed_update = use_delayed_update
         self.normalize_advantages = normalize_advantages
+        self.use_data_sharing = use_data_sharing
+        self.use_value_replay = use_value_replay
+        self.bootstrap_mask_prob = bootstrap_mask_prob
 
     @override(ConnectorV2)
     def __call__(
@@ -93,16 +107,32 @@ class DEPOAdvantages(ConnectorV2):
         else:
             mask = torch.ones_like(rewards, dtype=torch.bool)
         rows = torch.arange(obs.shape[0], device=device)
+        k = module.num_members
+        # (N, K): rows whose statistics member k's advantages are standardised over.
+        own = member[:, None] == torch.arange(k, device=device)[None, :]
+        stats_mask = (mask[:, None] & own) if not self.use_data_sharing else mask[:, None].expand(-1, k)
 
         # Task advantages with the behaviour critic (Eq. 10's A_{pi_i}).
-        behaviour_values = module.critic_values(obs)[member, rows]
+        critic_values = module.critic_values(obs)  # (K, N)
+        behaviour_values = critic_values[member, rows]
         adv = objectives.gae(rewards, behaviour_values, terminateds, truncateds, self.gamma, self.lambda_)
-        out = {
-            Postprocessing.VALUE_TARGETS: adv + behaviour_values,
-            Postprocessing.ADVANTAGES: (
-                objectives.masked_standardize(adv, mask) if self.normalize_advantages else adv
-            ),
-        }
+        out = {Postprocessing.VALUE_TARGETS: adv + behaviour_values}
+        if self.use_value_replay:
+            # Value replay: A_{pi_k} from member k's own critic on every row, (N, K).
+            adv = objectives.gae(
+                rewards[:, None], critic_values.transpose(0, 1), terminateds, truncateds, self.gamma, self.lambda_
+            )
+        if self.normalize_advantages:
+            if adv.dim() == 1 and self.use_data_sharing:
+                adv = objectives.masked_standardize(adv, mask)
+            else:
+                per_member = adv[:, None].expand(-1, k) if adv.dim() == 1 else adv
+                standardized = objectives.masked_standardize(per_member, stats_mask)
+                # Without sharing, each row is standardised with its collector's stats.
+                adv = standardized if adv.dim() == 2 else standardized[rows, member]
+        out[Postprocessing.ADVANTAGES] = adv
+        if self.bootstrap_mask_prob > 0.0:
+            out[BOOTSTRAP_MASK] = torch.rand(obs.shape[0], k, device=device) < self.bootstrap_mask_prob
         if not self.use_diversity:
             return out
 
@@ -123,6 +153,6 @@ class DEPOAdvantages(ConnectorV2):
             out[DIV_VALUE_TARGETS] = div_adv
         out[DIV_REWARDS] = div_rewards
         out[DIV_ADVANTAGES] = (
-            objectives.masked_standardize(div_adv, mask) if self.normalize_advantages else div_adv
+            objectives.masked_standardize(div_adv, stats_mask) if self.normalize_advantages else div_adv
         )
         return out

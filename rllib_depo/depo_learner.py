@@ -1,6 +1,6 @@
 """Framework-agnostic part of DEPO's learner: connector pipeline, KL state, metric bookkeeping."""
 
-from typing import Any, Dict
+from typing import Any, Dict, List
 
 import numpy as np
 
@@ -14,8 +14,9 @@ from ray.rllib.utils.typing import ModuleID, StateDict
 
 from rllib_depo.depo_advantages import DEPOAdvantages
 
-# Name of the per-member KL coefficients in the learner state (checkpoints).
+# Names of DEPO's learner state entries (checkpoints).
 KL_COEFFS_STATE_KEY = "depo_kl_coeffs"
+FUSION_STATE_KEY = "depo_fusion"
 
 
 class DEPOLearner(PPOLearner):
@@ -40,8 +41,23 @@ class DEPOLearner(PPOLearner):
                     use_dvn=self.config.use_dvn,
                     use_delayed_update=self.config.use_delayed_update,
                     normalize_advantages=self.config.normalize_advantages,
+                    use_data_sharing=self.config.use_data_sharing,
+                    use_value_replay=self.config.use_value_replay,
+                    bootstrap_mask_prob=(
+                        self.config.bootstrap_mask_prob if self.config.use_bootstrap_masks else 0.0
+                    ),
                 )
             )
+        # Adapted beta of the "extra_loss"/"adaptive_bisector" fusions, and each
+        # member's diversity over the last `beta_window` iterations.
+        self.depo_betas: Dict[ModuleID, np.ndarray] = LambdaDefaultDict(
+            lambda module_id: np.full(
+                self.config.get_config_for_module(module_id).num_policies,
+                self.config.get_config_for_module(module_id).fusion_beta,
+                dtype=np.float32,
+            )
+        )
+        self.depo_diversity_history: Dict[ModuleID, List[np.ndarray]] = LambdaDefaultDict(lambda module_id: [])
         self.depo_kl_coeffs: Dict[ModuleID, Any] = LambdaDefaultDict(
             lambda module_id: self._get_tensor_variable(
                 np.full(
@@ -58,6 +74,13 @@ class DEPOLearner(PPOLearner):
         state[KL_COEFFS_STATE_KEY] = {
             mid: convert_to_numpy(self.depo_kl_coeffs[mid]) for mid in self.module.keys()
         }
+        state[FUSION_STATE_KEY] = {
+            mid: {
+                "beta": np.array(self.depo_betas[mid]),
+                "diversity_history": [np.array(h) for h in self.depo_diversity_history[mid]],
+            }
+            for mid in self.module.keys()
+        }
         return state
 
     @override(Learner)
@@ -65,6 +88,32 @@ class DEPOLearner(PPOLearner):
         super().set_state(state)
         for mid, coeffs in state.get(KL_COEFFS_STATE_KEY, {}).items():
             self._set_kl_coeffs(mid, coeffs)
+        for mid, fusion in state.get(FUSION_STATE_KEY, {}).items():
+            self.depo_betas[mid] = np.array(fusion["beta"], dtype=np.float32)
+            self.depo_diversity_history[mid] = [np.array(h) for h in fusion["diversity_history"]]
 
+    def adapt_fusion_beta(self, module_id: ModuleID, diversity: np.ndarray) -> np.ndarray:
+        """Sec. 4.4's rule: beta +0.05 where a member's diversity is below its mean
+        over the past ``beta_window`` iterations, -0.05 otherwise (once per iteration)."""
+        import torch
+
+        from rllib_depo import objectives
+
+        config = self.config.get_config_for_module(module_id)
+        history = self.depo_diversity_history[module_id]
+        beta = self.depo_betas[module_id]
+        if history:
+            high = 1.0 if config.fusion == "adaptive_bisector" else float("inf")
+            beta = objectives.adapt_beta(
+                torch.as_tensor(beta),
+                torch.as_tensor(diversity, dtype=torch.float32),
+                torch.as_tensor(np.mean(history, axis=0), dtype=torch.float32),
+                step=config.beta_step,
+                high=high,
+            ).numpy()
+        history.append(np.asarray(diversity, dtype=np.float32))
+        del history[: max(0, len(history) - config.beta_window)]
+        self.depo_betas[module_id] = beta
+        return beta
     def _set_kl_coeffs(self, module_id: ModuleID, coeffs: np.ndarray) -> None:
         raise NotImplementedError

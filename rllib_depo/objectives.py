@@ -197,11 +197,59 @@ def gae(
 
 
 def masked_standardize(x: torch.Tensor, mask: torch.Tensor, dim: int = 0) -> torch.Tensor:
-    """Standardises ``x`` along ``dim`` using only rows where ``mask`` is true."""
-    shape = [1] * x.dim()
-    shape[dim] = x.shape[dim]
-    m = mask.to(x.dtype).reshape(shape)
+    """Standardises ``x`` along ``dim`` using only rows where ``mask`` is true.
+
+    ``mask`` has either x's shape (one mask per column) or just x's ``dim`` axis.
+    """
+    if mask.shape == x.shape:
+        m = mask.to(x.dtype)
+    else:
+        shape = [1] * x.dim()
+        shape[dim] = x.shape[dim]
+        m = mask.to(x.dtype).reshape(shape)
     n = m.sum(dim=dim, keepdim=True).clamp_min(1.0)
     mean = (x * m).sum(dim=dim, keepdim=True) / n
     var = ((x - mean).pow(2) * m).sum(dim=dim, keepdim=True) / n
     return (x - mean) / var.sqrt().clamp_min(1e-4)
+
+
+def extra_loss_fusion(task_grad: torch.Tensor, div_grad: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """"Extra Loss" ablation (Sec. 4.4, Hong et al. 2018): ``g = g_t + beta * g_d``.
+
+    ``beta`` has the leading shape of the gradients (one value per member).
+    """
+    return task_grad + beta.unsqueeze(-1) * div_grad
+
+
+def adaptive_bisector_fusion(task_grad: torch.Tensor, div_grad: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """"w/ Ada. Div." ablation (Table 4): direction ``d = Z((1-beta) Z(g_t) + beta Z(g_d))``.
+
+    The magnitude is ``(1-beta) g_t.d + beta g_d.d``: unlike Eq. 20 the diversity
+    projection is not bounded by the task's (no min), as the paper describes.
+    At beta = 0.5 the direction is Eq. 20's bisector. Degenerate cases (a zero
+    gradient, a zero combined direction) fall back to g_t.
+    """
+    b = beta.unsqueeze(-1)
+    norm_t = task_grad.norm(dim=-1, keepdim=True)
+    norm_d = div_grad.norm(dim=-1, keepdim=True)
+    combo = (1.0 - b) * task_grad / norm_t.clamp_min(_FUSION_EPS) + b * div_grad / norm_d.clamp_min(_FUSION_EPS)
+    norm_c = combo.norm(dim=-1, keepdim=True)
+    d = combo / norm_c.clamp_min(_FUSION_EPS)
+    magnitude = (1.0 - b) * (task_grad * d).sum(-1, keepdim=True) + b * (div_grad * d).sum(-1, keepdim=True)
+    degenerate = (norm_t <= _FUSION_EPS) | (norm_d <= _FUSION_EPS) | (norm_c <= 1e-6)
+    return torch.where(degenerate, task_grad, magnitude * d)
+
+
+def adapt_beta(
+    beta: torch.Tensor,
+    diversity: torch.Tensor,
+    running_mean: torch.Tensor,
+    step: float = 0.05,
+    low: float = 0.0,
+    high: float = float("inf"),
+) -> torch.Tensor:
+    """The ablations' beta rule (Sec. 4.4): ``+step`` where a member's diversity is
+    below its running mean over past iterations, ``-step`` otherwise; clipped to
+    ``[low, high]``."""
+    moved = torch.where(diversity < running_mean, beta + step, beta - step)
+    return moved.clamp(low, high)

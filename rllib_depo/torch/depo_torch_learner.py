@@ -30,6 +30,7 @@ from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 
 from rllib_depo import objectives
 from rllib_depo.depo import (
+    BETA,
     DIVERSITY_REWARD_MEAN,
     KL,
     KL_COEFF,
@@ -38,7 +39,7 @@ from rllib_depo.depo import (
     SKIPPED_UPDATES,
     member_key,
 )
-from rllib_depo.depo_advantages import DIV_ADVANTAGES, DIV_REWARDS, DIV_VALUE_TARGETS
+from rllib_depo.depo_advantages import BOOTSTRAP_MASK, DIV_ADVANTAGES, DIV_REWARDS, DIV_VALUE_TARGETS
 from rllib_depo.depo_learner import DEPOLearner
 from rllib_depo.torch.depo_torch_rl_module import DVN_VALUES, LOG_STD, MEANS, MEMBER_INDEX_COLUMN
 
@@ -131,17 +132,29 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         mask = batch[Columns.LOSS_MASK].float() if Columns.LOSS_MASK in batch else torch.ones_like(
             batch[Columns.ACTION_LOGP]
         )
-        num_valid = mask.sum().clamp_min(1.0)
+        behaviour = batch[MEMBER_INDEX_COLUMN].long()
+        # (K, B) weight of row b in member k's actor and DVN losses: the whole
+        # shared batch (Eq. 10), or k's own rows ("w/o Sharing"), times k's
+        # bootstrap subset ("w/ Mask").
+        weights = mask[None].expand(k, -1)
+        if not config.use_data_sharing:
+            weights = weights * (behaviour[None] == torch.arange(k, device=mask.device)[:, None]).float()
+        if BOOTSTRAP_MASK in batch:
+            weights = weights * batch[BOOTSTRAP_MASK].float().transpose(0, 1)
+        num_valid = weights.sum(dim=-1).clamp_min(1.0)
 
         def masked_mean(x):  # (K, B) -> (K,)
-            return (x * mask).sum(dim=-1) / num_valid
+            return (x * weights).sum(dim=-1) / num_valid
 
         surrogate = objectives.two_side_clip if config.use_two_side_clip else objectives.ppo_clip
         # rho = pi_k(a|s) / pi_i(a|s), i the behaviour member (Eqs. 9-10).
         logp = objectives.gaussian_log_prob(actions[None], means, log_std)
         ratio = torch.exp(logp - batch[Columns.ACTION_LOGP].float()[None])
         # Task objective, Eq. 18 (Eq. 5 with TSC off), on the shared batch.
-        task_surrogate = masked_mean(surrogate(ratio, batch[Postprocessing.ADVANTAGES][None], config.clip_param))
+        advantages = batch[Postprocessing.ADVANTAGES]
+        # (B,) A_{pi_i} shared by all members, or (B, K) with value replay.
+        advantages = advantages[None] if advantages.dim() == 1 else advantages.transpose(0, 1)
+        task_surrogate = masked_mean(surrogate(ratio, advantages, config.clip_param))
         behaviour_mean, behaviour_log_std = batch[Columns.ACTION_DIST_INPUTS].float().chunk(2, dim=-1)
         kl = masked_mean(objectives.gaussian_kl(behaviour_mean[None], behaviour_log_std[None], means, log_std))
         entropy = objectives.gaussian_entropy(fwd_out[LOG_STD])
@@ -156,7 +169,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             vf_err = (values - batch[Postprocessing.VALUE_TARGETS][None]).pow(2)
             vf_loss = masked_mean(torch.clamp(vf_err, 0, config.vf_clip_param))
         else:
-            idx, valid = own_rows_index(batch[MEMBER_INDEX_COLUMN].long(), k)
+            idx, valid = own_rows_index(behaviour, k)
             values = module.critic_values(obs[idx])  # (K, M)
             vf_err = (values - batch[Postprocessing.VALUE_TARGETS][idx]).pow(2)
             own_mask = valid.float() * mask[idx]
@@ -226,7 +239,16 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             flat_t, flat_o = pieces[0], pieces[1]
             if div_grads is not None:
                 flat_d = pieces[2]
-                fused = objectives.fuse_gradients(flat_t, flat_d)  # Eq. 20, per member
+                if config.fusion == "bisector":
+                    fused = objectives.fuse_gradients(flat_t, flat_d)  # Eq. 20, per member
+                else:
+                    beta = torch.as_tensor(self.depo_betas[module_id], device=flat_t.device)
+                    fusion = (
+                        objectives.extra_loss_fusion
+                        if config.fusion == "extra_loss"
+                        else objectives.adaptive_bisector_fusion
+                    )
+                    fused = fusion(flat_t, flat_d, beta)
                 similarity = objectives.cosine_similarity(flat_t, flat_d)
             else:
                 fused = flat_t
@@ -337,4 +359,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             logged[DIVERSITY_REWARD_MEAN] = float(values[LEARNER_METRICS.index(DIVERSITY_REWARD_MEAN)].mean())
             logged[OBJECTIVE_SIMILARITY] = float(values[LEARNER_METRICS.index(OBJECTIVE_SIMILARITY)].mean())
             logged[SKIPPED_UPDATES] = self._depo_skipped_updates.pop(module_id, 0)
+            if config.use_diversity and config.fusion != "bisector":
+                beta = self.adapt_fusion_beta(module_id, values[LEARNER_METRICS.index(DIVERSITY_REWARD_MEAN)])
+                for k, b in enumerate(beta):
+                    logged[member_key(k, BETA)] = float(b)
+                logged[BETA] = float(np.mean(beta))
             self.metrics.log_dict(logged, key=module_id, window=1)

@@ -3,7 +3,7 @@
 One RLModule (module id ``default_policy``) holds the whole ensemble so that all
 K members are computed with one batched matmul per layer (`EnsembleMLP`).
 
-Acting (see `policy_mode`):
+Acting (see `policy_mode`; the deployed default is model_config ``aggregation``):
 - ``None`` (training, the default for exploration): row j of a batch, i.e.
   vector sub-env j of an env runner, is driven by member ``j mod K`` alone, so
   every member explores its own env copies (Sec. 3.2). The behaviour member's
@@ -12,6 +12,12 @@ Acting (see `policy_mode`):
   members' actions. Exploring, that average of K independent Gaussian samples is
   itself the Gaussian ``N(mean_k mu_k, sum_k sigma_k^2 / K^2)``; deterministic,
   it is the average of the means.
+- ``"median"`` / ``"elite"`` (Table 3): the single member whose latest evaluation
+  return is the median / the best (buffers ``median_member`` / ``elite_member``,
+  set by the algorithm after each evaluation and kept in checkpoints; before any
+  evaluation they fall back to the average);
+- ``"voting"`` (Table 3): at each state the member whose critic gives the highest
+  v_i(s) acts;
 - an int k: member k alone.
 """
 
@@ -29,6 +35,7 @@ from ray.rllib.core.rl_module.rl_module import RLModule
 from ray.rllib.core.rl_module.torch import TorchRLModule
 from ray.rllib.utils.annotations import override
 
+from rllib_depo import objectives
 from rllib_depo.torch.ensemble_mlp import EnsembleMLP
 
 # Extra column written at sampling time: the index of the behaviour member.
@@ -39,6 +46,8 @@ LOG_STD = "depo_log_std"
 DVN_VALUES = "depo_dvn_values"
 
 ENSEMBLE = "ensemble"
+# Test-time aggregations (Eq. 6 and Table 3). "average" is Eq. 6 (alias "ensemble").
+AGGREGATIONS = ("average", "median", "elite", "voting")
 
 
 def check_spaces(observation_space: gym.Space, action_space: gym.Space) -> None:
@@ -90,6 +99,13 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         self.target_actor = copy.deepcopy(self.actor)
         for p in self.target_actor.parameters():
             p.requires_grad_(False)
+        # Members chosen by evaluation return for the "elite"/"median" aggregations
+        # (-1: not evaluated yet). Buffers: synced to env runners, checkpointed.
+        self.register_buffer("elite_member", torch.tensor(-1, dtype=torch.long))
+        self.register_buffer("median_member", torch.tensor(-1, dtype=torch.long))
+        self.aggregation = cfg.get("aggregation", "average")
+        if self.aggregation not in AGGREGATIONS:
+            raise ValueError(f"aggregation={self.aggregation!r} is not one of {AGGREGATIONS}.")
         # How this module acts; see the module docstring. Not part of the state.
         self.policy_mode: Optional[Union[str, int]] = None
 
@@ -100,15 +116,25 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
     # ---- acting -------------------------------------------------------------
 
     def set_policy_mode(self, mode: Optional[Union[str, int]]) -> None:
-        """``None`` (members route by row), ``"ensemble"`` (Eq. 6) or a member index."""
-        if mode not in (None, ENSEMBLE) and not (
-            isinstance(mode, (int, np.integer)) and 0 <= int(mode) < self.num_members
-        ):
+        """``None`` (members route by row when exploring, the configured aggregation
+        in inference), an aggregation name (``"ensemble"`` = ``"average"``) or a
+        member index."""
+        is_member = isinstance(mode, (int, np.integer)) and not isinstance(mode, bool)
+        if not (mode is None or mode == ENSEMBLE or mode in AGGREGATIONS or is_member):
             raise ValueError(
-                f"policy mode {mode!r} is not None, {ENSEMBLE!r} or a member index in "
-                f"[0, {self.num_members})."
+                f"policy mode {mode!r} is not None, one of {(ENSEMBLE,) + AGGREGATIONS} or a member index."
             )
-        self.policy_mode = None if mode is None else (mode if mode == ENSEMBLE else int(mode))
+        if is_member and not 0 <= int(mode) < self.num_members:
+            raise ValueError(f"policy mode {mode!r}: member index must lie in [0, {self.num_members}).")
+        self.policy_mode = int(mode) if is_member else mode
+
+    def set_selected_members(self, elite: int, median: int) -> None:
+        """Members the "elite" and "median" aggregations use (Table 3)."""
+        for name, k in (("elite", elite), ("median", median)):
+            if not 0 <= int(k) < self.num_members:
+                raise ValueError(f"{name} member {k} is not in [0, {self.num_members}).")
+        self.elite_member.fill_(int(elite))
+        self.median_member.fill_(int(median))
 
     def actor_means(self, obs: torch.Tensor, target: bool = False) -> torch.Tensor:
         """``(B, D)`` observations to ``(K, B, A)`` action means of all members."""
@@ -136,9 +162,18 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
             else:
                 mean = self.actor(obs)[member, torch.arange(b, device=obs.device)]
             log_std = self.log_std[member]
-        elif mode == ENSEMBLE:
+        elif mode in ("median", "elite"):
+            chosen = int((self.elite_member if mode == "elite" else self.median_member).item())
+            return self._act(obs, chosen if chosen >= 0 else ENSEMBLE)
+        elif mode == "voting":
+            # Table 3's Voting: the member with the highest v_i(s) acts at s.
+            member = self.critic_values(obs).argmax(dim=0)
+            rows = torch.arange(b, device=obs.device)
+            mean = self.actor(obs)[member, rows]
+            log_std = self.log_std[member]
+        elif mode in (ENSEMBLE, "average"):
             # Eq. 6: average of K independent Gaussian samples.
-            mean = self.actor(obs).mean(dim=0)
+            mean = objectives.ensemble_average(self.actor(obs))
             var = torch.exp(2.0 * self.log_std).sum(dim=0) / (k * k)
             log_std = (0.5 * torch.log(var)).expand_as(mean)
             member = torch.full((b,), -1, dtype=torch.long, device=obs.device)
@@ -159,12 +194,12 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
     @override(TorchRLModule)
     def _forward_inference(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
         with torch.no_grad():
-            mode = ENSEMBLE if self.policy_mode is None else self.policy_mode
+            mode = self.aggregation if self.policy_mode is None else self.policy_mode
             return self._act(batch[Columns.OBS], mode)
 
     @override(RLModule)
     def _forward(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
-        return self._act(batch[Columns.OBS], ENSEMBLE if self.policy_mode is None else self.policy_mode)
+        return self._act(batch[Columns.OBS], self.aggregation if self.policy_mode is None else self.policy_mode)
 
     @override(RLModule)
     def _forward_train(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:

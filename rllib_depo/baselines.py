@@ -1,0 +1,66 @@
+"""Baselines configured like a DEPO run: RLlib's PPO with the same networks and settings."""
+
+from ray.rllib.algorithms.ppo import PPOConfig
+from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+
+from rllib_depo.depo import DEPOConfig
+
+# PPO settings copied from the DEPO config (PPO's own meaning of each is the same).
+_SHARED_TRAINING = (
+    "lr",
+    "gamma",
+    "lambda_",
+    "train_batch_size",
+    "train_batch_size_per_learner",
+    "minibatch_size",
+    "num_epochs",
+    "shuffle_batch_per_epoch",
+    "kl_coeff",
+    "kl_target",
+    "use_kl_loss",
+    "clip_param",
+    "vf_clip_param",
+    "vf_loss_coeff",
+    "entropy_coeff",
+    "grad_clip",
+)
+
+
+def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
+    """RLlib's PPO with the env, env runners, learners, seed, networks and PPO
+    hyper-parameters of ``depo_config``.
+
+    The policy is one Gaussian with a state-independent log-std
+    (``free_log_std=True``) and the same ``fcnet_hiddens`` / ``fcnet_activation``,
+    i.e. one DEPO member; PPO's critic has its own network (``vf_share_layers``
+    False), like DEPO's. ``grad_clip`` clips PPO's whole module, as DEPO clips
+    each member.
+    """
+    model = depo_config.model_config
+    ppo = PPOConfig()
+    ppo.environment(depo_config.env, env_config=depo_config.env_config)
+    ppo.env_runners(
+        num_env_runners=depo_config.num_env_runners,
+        num_envs_per_env_runner=depo_config.num_envs_per_env_runner,
+        rollout_fragment_length=depo_config.rollout_fragment_length,
+    )
+    ppo.learners(
+        num_learners=depo_config.num_learners,
+        num_gpus_per_learner=depo_config.num_gpus_per_learner,
+    )
+    ppo.training(**{name: getattr(depo_config, name) for name in _SHARED_TRAINING})
+    ppo.rl_module(
+        model_config=DefaultModelConfig(
+            fcnet_hiddens=list(model.get("fcnet_hiddens", [256, 256])),
+            fcnet_activation=model.get("fcnet_activation", "relu"),
+            free_log_std=True,
+            vf_share_layers=False,
+        )
+    )
+    ppo.debugging(seed=depo_config.seed)
+    ppo.evaluation(
+        evaluation_interval=depo_config.evaluation_interval,
+        evaluation_duration=depo_config.evaluation_duration,
+        evaluation_num_env_runners=depo_config.evaluation_num_env_runners,
+    )
+    return ppo

@@ -1,0 +1,43 @@
+"""IPPO: K PPO policies trained independently (Fig. 1's baseline).
+
+The same ensemble machinery as DEPO (each member on its own env copies,
+evaluation of every member and of every aggregation) with DEPO's mechanisms
+off: no data sharing (each member trains on the rows it collected), no
+diversity regularisation, PPO's clipped surrogate (Eq. 5) instead of TSC.
+Fig. 1 reports that such independently trained policies score *lower* as a
+uniform mixture than alone; `evaluate()` measures exactly that.
+"""
+
+from ray.rllib.utils.annotations import override
+
+from rllib_depo.depo import DEPO, DEPOConfig
+
+
+class IPPOConfig(DEPOConfig):
+    """DEPOConfig with sharing, diversity and TSC off; everything else as DEPO's."""
+
+    def __init__(self, algo_class=None):
+        super().__init__(algo_class=algo_class or IPPO)
+        self.use_data_sharing = False
+        self.use_diversity = False
+        self.use_two_side_clip = False
+
+    @override(DEPOConfig)
+    def validate(self) -> None:
+        for name in ("use_data_sharing", "use_diversity", "use_two_side_clip"):
+            if getattr(self, name):
+                self._value_error(
+                    f"IPPO trains independent PPO policies: {name} must stay False. For "
+                    "DEPO's mechanisms use DEPOConfig (e.g. DEPOConfig().training("
+                    "use_diversity=False) shares data without diversity)."
+                )
+        super().validate()
+
+
+class IPPO(DEPO):
+    """K independent PPO policies, evaluated as members and as ensembles."""
+
+    @classmethod
+    @override(DEPO)
+    def get_default_config(cls) -> IPPOConfig:
+        return IPPOConfig()
