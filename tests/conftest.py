@@ -27,14 +27,14 @@ def numpy_gaussian_logp(actions, mean, log_std):
     return (-0.5 * ((actions - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
 
 
-def small_depo_config(env="Pendulum-v1", k=3, batch=300, **training):
-    """A DEPO config that builds in a second: small nets, local env runner."""
+def small_depo_config(env="Pendulum-v1", k=3, batch=300, config_cls=None, **training):
+    """A DEPO (or ``config_cls``) config that builds in a second: small nets, local env runner."""
     from rllib_depo import DEPOConfig
 
     kw = dict(num_policies=k, train_batch_size=batch, minibatch_size=batch, num_epochs=1)
     kw.update(training)
     return (
-        DEPOConfig()
+        (config_cls or DEPOConfig)()
         .environment(env)
         .env_runners(num_env_runners=0)
         .training(**kw)

@@ -209,3 +209,67 @@ def test_two_learners_average_gradients_before_fusion_and_stay_identical(ray_ses
     for key in ref_weights:
         if not key.startswith("target_actor"):
             np.testing.assert_allclose(w0[key], ref_weights[key], rtol=0, atol=2.5e-4, err_msg=key)
+
+
+def test_elite_and_median_come_from_member_returns_everywhere(ray_session):
+    algo = hopper_config(1).build_algo()
+    try:
+        chosen = algo.set_selected_members([3.0, float("nan"), 7.0])
+        assert chosen == {"elite": 2, "median": 0}
+        learner_module = algo.learner_group._learner.module[DEFAULT_MODULE_ID].unwrapped()
+        assert (learner_module.elite_member.item(), learner_module.median_member.item()) == (2, 0)
+        remote = algo.env_runner_group.foreach_env_runner(
+            lambda r: (int(r.module.elite_member), int(r.module.median_member)), local_env_runner=False
+        )
+        assert remote == [(2, 0)]
+        with pytest.raises(ValueError, match="need 3 member returns"):
+            algo.set_selected_members([1.0, 2.0])
+    finally:
+        algo.stop()
+
+
+def test_ippo_trains_evaluates_members_and_aggregations_and_restores(ray_session, tmp_path):
+    from rllib_depo import IPPO, IPPOConfig
+
+    config = (
+        IPPOConfig()
+        .environment("Hopper-v5")
+        .env_runners(num_env_runners=0)
+        .training(num_policies=K, train_batch_size=600, minibatch_size=300, num_epochs=2)
+        .rl_module(model_config={"fcnet_hiddens": [32, 32]})
+        .evaluation(evaluation_interval=1, evaluation_duration=2)
+    )
+    algo = config.build_algo()
+    try:
+        result = algo.train()
+        check_result(result, evaluated=True)
+        for name in ("median", "elite", "voting"):
+            assert finite(result["evaluation"][name][EPISODE_RETURN_MEAN])
+        algo.save_to_path(str(tmp_path))
+        state = learner_state(algo)
+    finally:
+        algo.stop()
+    restored = IPPO.from_checkpoint(str(tmp_path))
+    try:
+        assert isinstance(restored, IPPO)
+        assert_states_equal(state, learner_state(restored))
+    finally:
+        restored.stop()
+
+
+def test_ppo_baseline_uses_the_same_networks_and_settings(ray_session):
+    from ray.rllib.algorithms.ppo import PPO
+    from rllib_depo import ppo_config_like
+
+    depo = hopper_config(0, lr=3e-4, lambda_=0.95)
+    ppo = ppo_config_like(depo)
+    for name in ("lr", "lambda_", "gamma", "train_batch_size", "minibatch_size", "num_epochs", "kl_coeff", "grad_clip", "vf_clip_param", "clip_param"):
+        assert getattr(ppo, name) == getattr(depo, name), name
+    assert ppo.model_config["fcnet_hiddens"] == [64, 64] and ppo.model_config["free_log_std"]
+    assert ppo.num_envs_per_env_runner == depo.num_envs_per_env_runner
+    algo = ppo.build_algo()
+    try:
+        assert isinstance(algo, PPO)
+        assert finite(algo.train()["env_runners"][EPISODE_RETURN_MEAN])
+    finally:
+        algo.stop()

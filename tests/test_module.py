@@ -154,3 +154,65 @@ def test_unsupported_spaces_and_modes_are_rejected_with_a_reason():
     for bad in (3, -1, "median?"):
         with pytest.raises(ValueError, match="policy mode"):
             m.set_policy_mode(bad)
+
+
+def _set_constant_critics(module, values):
+    """Critic k outputs values[k] everywhere (hand-built voting case)."""
+    with torch.no_grad():
+        last = [m for m in module.critic.net if hasattr(m, "weight")][-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.as_tensor(values, dtype=torch.float32).reshape(-1, 1, 1))
+
+
+def test_voting_acts_with_the_member_whose_critic_is_highest():
+    m = make_module(k=3)
+    obs = obs_batch(4)
+    refs = np.stack([numpy_member_forward(m.actor, k, obs.numpy(), "tanh") for k in range(3)])
+    m.set_policy_mode("voting")
+    for best, values in ((1, [0.0, 5.0, 2.0]), (2, [0.0, -1.0, 0.5]), (0, [3.0, 1.0, 2.0])):
+        _set_constant_critics(m, values)
+        out = m.forward_inference({Columns.OBS: obs})
+        np.testing.assert_allclose(out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2], refs[best], rtol=1e-5, atol=1e-6)
+        assert set(out[MEMBER_INDEX_COLUMN].tolist()) == {best}
+    # State-dependent values: each row picks the member whose critic is highest there.
+    torch.manual_seed(3)
+    m2 = make_module(k=3)
+    obs = obs_batch(64)
+    values = np.stack([numpy_member_forward(m2.critic, k, obs.numpy(), "tanh")[:, 0] for k in range(3)])
+    best = values.argmax(0)
+    assert len(set(best.tolist())) > 1
+    m2.set_policy_mode("voting")
+    out = m2.forward_inference({Columns.OBS: obs})
+    assert out[MEMBER_INDEX_COLUMN].tolist() == best.tolist()
+    means = np.stack([numpy_member_forward(m2.actor, k, obs.numpy(), "tanh") for k in range(3)])
+    np.testing.assert_allclose(out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2], means[best, np.arange(64)], rtol=1e-5, atol=1e-6)
+
+
+def test_elite_and_median_act_with_the_selected_members_and_average_before():
+    m = make_module(k=3)
+    obs = obs_batch(4)
+    refs = np.stack([numpy_member_forward(m.actor, k, obs.numpy(), "tanh") for k in range(3)])
+    for mode in ("elite", "median"):
+        m.set_policy_mode(mode)  # not evaluated yet: the Eq. 6 average
+        out = m.forward_inference({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS].numpy()
+        np.testing.assert_allclose(out[:, :2], refs.mean(0), rtol=1e-5, atol=1e-6)
+    m.set_selected_members(elite=2, median=0)
+    for mode, k in (("elite", 2), ("median", 0)):
+        m.set_policy_mode(mode)
+        out = m.forward_inference({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS].numpy()
+        np.testing.assert_allclose(out[:, :2], refs[k], rtol=1e-5, atol=1e-6)
+    # The choice is module state: it travels with weights and checkpoints.
+    other = make_module(k=3)
+    other.set_state(m.get_state())
+    assert other.elite_member.item() == 2 and other.median_member.item() == 0
+
+
+def test_configured_aggregation_is_what_inference_uses():
+    m = make_module(k=3, aggregation="voting")
+    _set_constant_critics(m, [0.0, 0.0, 9.0])
+    obs = obs_batch(3)
+    ref = numpy_member_forward(m.actor, 2, obs.numpy(), "tanh")
+    out = m.forward_inference({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS].numpy()
+    np.testing.assert_allclose(out[:, :2], ref, rtol=1e-5, atol=1e-6)
+    # Exploring in training mode still routes sub-env j to member j mod K.
+    assert m.forward_exploration({Columns.OBS: obs})[MEMBER_INDEX_COLUMN].tolist() == [0, 1, 2]
