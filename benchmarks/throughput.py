@@ -16,43 +16,26 @@ import sys
 import time
 
 import ray
-from ray.rllib.algorithms.ppo import PPOConfig
-from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
-from rllib_depo import DEPOConfig
-
-NETWORK = {"fcnet_hiddens": [256, 256], "fcnet_activation": "relu"}
+from rllib_depo import DEPOConfig, ppo_config_like
 
 
 def make_configs(args):
-    common = dict(
-        train_batch_size=args.train_batch_size,
-        minibatch_size=args.minibatch_size,
-        num_epochs=args.num_epochs,
-        lr=1e-4,
-        gamma=0.99,
-        lambda_=1.0,
-        kl_coeff=1.0,
-        grad_clip=10.0,
-    )
-    runners = dict(num_env_runners=args.num_env_runners, num_envs_per_env_runner=args.num_envs)
-    ppo = (
-        PPOConfig()
-        .environment(args.env)
-        .env_runners(**runners)
-        .training(**common)
-        .rl_module(model_config=DefaultModelConfig(free_log_std=True, **NETWORK))
-        .debugging(seed=args.seed)
-    )
     depo = (
         DEPOConfig()
         .environment(args.env)
-        .env_runners(**runners)
-        .training(num_policies=args.num_policies, **common)
-        .rl_module(model_config=NETWORK)
+        .env_runners(num_env_runners=args.num_env_runners, num_envs_per_env_runner=args.num_envs)
+        .training(
+            num_policies=args.num_policies,
+            train_batch_size=args.train_batch_size,
+            minibatch_size=args.minibatch_size,
+            num_epochs=args.num_epochs,
+        )
+        .rl_module(model_config={"fcnet_hiddens": [256, 256], "fcnet_activation": "relu"})
         .debugging(seed=args.seed)
     )
-    return {"PPO": ppo, "DEPO": depo}
+    # PPO with DEPO's networks (one member's) and hyper-parameters.
+    return {"PPO": ppo_config_like(depo), "DEPO": depo}
 
 
 class _Stopwatch:

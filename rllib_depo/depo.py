@@ -272,21 +272,14 @@ class DEPOConfig(PPOConfig):
             self.num_policies = num_policies
             if not self._num_envs_set_by_user and isinstance(num_policies, int) and num_policies >= 1:
                 self.num_envs_per_env_runner = num_policies
-        if tau is not NotProvided:
-            self.tau = tau
-        if use_diversity is not NotProvided:
-            self.use_diversity = use_diversity
-        if use_dvn is not NotProvided:
-            self.use_dvn = use_dvn
-        if use_delayed_update is not NotProvided:
-            self.use_delayed_update = use_delayed_update
-        if use_two_side_clip is not NotProvided:
-            self.use_two_side_clip = use_two_side_clip
-        if normalize_advantages is not NotProvided:
-            self.normalize_advantages = normalize_advantages
-        if critic_on_shared_batch is not NotProvided:
-            self.critic_on_shared_batch = critic_on_shared_batch
         for name, value in (
+            ("tau", tau),
+            ("use_diversity", use_diversity),
+            ("use_dvn", use_dvn),
+            ("use_delayed_update", use_delayed_update),
+            ("use_two_side_clip", use_two_side_clip),
+            ("normalize_advantages", normalize_advantages),
+            ("critic_on_shared_batch", critic_on_shared_batch),
             ("aggregation", aggregation),
             ("use_data_sharing", use_data_sharing),
             ("fusion", fusion),
