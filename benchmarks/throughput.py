@@ -1,6 +1,7 @@
 """Throughput benchmark: RLlib PPO and DEPO side by side in one run.
 
-Both algorithms use the same env, env runners, env copies per runner, train
+Iterations of the two alternate, so both see the same machine state. Both
+algorithms use the same env, env runners, env copies per runner, train
 batch, minibatch, epochs and 256x256 ReLU networks (the paper's settings by
 default). Per iteration it prints sampling seconds, learner seconds and the
 whole iteration, then the medians and DEPO/PPO ratios. Absolute times depend on
@@ -61,39 +62,59 @@ class _Stopwatch:
         return seconds
 
 
-def measure(name, config, iterations):
-    algo = config.build_algo()
-    # Both training steps sample through `synchronous_parallel_sample` and learn
-    # through `learner_group.update`.
-    module = sys.modules[type(algo).training_step.__module__]
-    sampler = _Stopwatch(module.synchronous_parallel_sample)
-    module.synchronous_parallel_sample = sampler
-    learner = _Stopwatch(algo.learner_group.update)
-    algo.learner_group.update = learner
-    rows = []
+class _Timed:
+    """One algorithm with stopwatches on its sampling and learner calls."""
+
+    def __init__(self, name, config):
+        self.name = name
+        self.algo = config.build_algo()
+        # Both training steps sample through `synchronous_parallel_sample` and
+        # learn through `learner_group.update`.
+        self.module = sys.modules[type(self.algo).training_step.__module__]
+        self.original_sampler = self.module.synchronous_parallel_sample
+        self.sampler = _Stopwatch(self.original_sampler)
+        self.learner = _Stopwatch(self.algo.learner_group.update)
+        self.algo.learner_group.update = self.learner
+        self.rows = []
+
+    def iterate(self, i):
+        self.module.synchronous_parallel_sample = self.sampler
+        try:
+            start = time.perf_counter()
+            result = self.algo.train()
+            total = time.perf_counter() - start
+        finally:
+            self.module.synchronous_parallel_sample = self.original_sampler
+        row = {
+            "sample_s": self.sampler.take(),
+            "learn_s": self.learner.take(),
+            "total_s": total,
+            "steps": result["env_runners"]["num_env_steps_sampled"],
+        }
+        self.rows.append(row)
+        print(
+            f"{self.name:5s} iter {i}: sample {row['sample_s']:7.2f} s  learn {row['learn_s']:7.2f} s  "
+            f"total {row['total_s']:7.2f} s  ({row['steps']:.0f} env steps)",
+            flush=True,
+        )
+
+    def medians(self):
+        # The first iteration includes warm-up; leave it out when there are more.
+        used = self.rows[1:] if len(self.rows) > 1 else self.rows
+        return {key: statistics.median(r[key] for r in used) for key in used[0]}
+
+
+def measure_interleaved(configs, iterations):
+    """Alternates one iteration of each algorithm, so both see the same machine state."""
+    timed = [_Timed(name, cfg) for name, cfg in configs.items()]
     try:
         for i in range(iterations):
-            start = time.perf_counter()
-            result = algo.train()
-            total = time.perf_counter() - start
-            row = {
-                "sample_s": sampler.take(),
-                "learn_s": learner.take(),
-                "total_s": total,
-                "steps": result["env_runners"]["num_env_steps_sampled"],
-            }
-            rows.append(row)
-            print(
-                f"{name:5s} iter {i}: sample {row['sample_s']:7.2f} s  learn {row['learn_s']:7.2f} s  "
-                f"total {row['total_s']:7.2f} s  ({row['steps']:.0f} env steps)",
-                flush=True,
-            )
+            for t in timed:
+                t.iterate(i)
     finally:
-        module.synchronous_parallel_sample = sampler.fn
-        algo.stop()
-    # The first iteration includes warm-up; leave it out when there are more.
-    used = rows[1:] if len(rows) > 1 else rows
-    return {key: statistics.median(r[key] for r in used) for key in used[0]}
+        for t in timed:
+            t.algo.stop()
+    return {t.name: t.medians() for t in timed}
 
 
 def main(argv=None):
@@ -114,7 +135,7 @@ def main(argv=None):
 
     ray.init(num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
     try:
-        medians = {name: measure(name, cfg, args.iterations) for name, cfg in make_configs(args).items()}
+        medians = measure_interleaved(make_configs(args), args.iterations)
     finally:
         ray.shutdown()
     ppo, depo = medians["PPO"], medians["DEPO"]

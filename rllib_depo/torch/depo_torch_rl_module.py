@@ -149,12 +149,20 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         """``(B, D)`` to ``(K, B)`` diversity values of all K DVNs."""
         return self.dvn(obs.float()).squeeze(-1)
 
+    def _routing(self, b: int, device) -> torch.Tensor:
+        """Row j -> member j mod K (cached per batch size: called every env step)."""
+        key = (b, str(device))
+        cache = self.__dict__.setdefault("_routing_cache", {})
+        if key not in cache:
+            cache[key] = torch.arange(b, device=device) % self.num_members
+        return cache[key]
+
     def _act(self, obs: torch.Tensor, mode) -> Dict[str, torch.Tensor]:
         obs = obs.float()
         b = obs.shape[0]
         k = self.num_members
         if mode is None:
-            member = torch.arange(b, device=obs.device) % k
+            member = self._routing(b, obs.device)
             if b % k == 0:
                 # Rows j, j+K, j+2K, ... belong to member j: one slice per member.
                 x = obs.reshape(b // k, k, -1).transpose(0, 1)
