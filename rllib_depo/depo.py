@@ -36,6 +36,7 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import (
     ALL_MODULES,
     ENV_RUNNER_RESULTS,
+    EVALUATION_RESULTS,
     ENV_RUNNER_SAMPLING_TIMER,
     LEARNER_RESULTS,
     LEARNER_UPDATE_TIMER,
@@ -384,6 +385,30 @@ class DEPOConfig(PPOConfig):
             self._value_error(
                 f"beta_window={self.beta_window!r} must be an int >= 1 and beta_step={self.beta_step!r} >= 0."
             )
+        if self.fusion == "adaptive_bisector" and not 0.0 <= self.fusion_beta <= 1.0:
+            self._value_error(
+                f"fusion_beta={self.fusion_beta!r} must lie in [0, 1] for the adaptive bisector: "
+                "(1-beta) Z(g_t) + beta Z(g_d) points against the task gradient otherwise."
+            )
+        if self.fusion == "extra_loss" and not self.fusion_beta >= 0.0:
+            self._value_error(f"fusion_beta={self.fusion_beta!r} must be >= 0 for the extra-loss fusion.")
+        if not self.in_evaluation and self.explore is False:
+            self._value_error(
+                "explore=False in the training config: members must sample their own actions "
+                "(Sec. 3.2). Keep explore=True; set evaluation_config={'explore': False} for "
+                "deterministic evaluation (DEPO's default)."
+            )
+        if self.grad_clip_by != "global_norm":
+            self._value_error(
+                f"grad_clip_by={self.grad_clip_by!r}: DEPO clips each member's gradient to global "
+                "norm grad_clip on its own; set grad_clip_by='global_norm'."
+            )
+        if self.evaluation_parallel_to_training:
+            self._value_error(
+                "evaluation_parallel_to_training=True: DEPO evaluates K members and 4 "
+                "aggregations one after another, which must all see the same weights. Set it "
+                "to False."
+            )
         if self.grad_clip is not None and not self.grad_clip > 0:
             self._value_error(f"grad_clip={self.grad_clip!r} must be > 0 or None.")
         if self.framework_str != "torch":
@@ -522,18 +547,23 @@ class DEPO(PPO):
         """
         results: Dict[str, Any] = {}
         k = self.config.num_policies
+        configured = ENSEMBLE_EVAL if self.config.aggregation == "average" else self.config.aggregation
+        # The configured aggregation goes last, so that only its episodes stay in
+        # RLlib's evaluation metrics (read by later iterations' results and Tune).
+        aggregations = [a for a in EVAL_AGGREGATIONS if a != configured] + [configured]
         try:
-            for mode in list(range(k)) + list(EVAL_AGGREGATIONS):
-                if mode == "median":
+            for mode in list(range(k)) + aggregations:
+                if mode == aggregations[0]:
                     returns = [results[f"member_{m}"].get(EPISODE_RETURN_MEAN, float("nan")) for m in range(k)]
                     self.set_selected_members(returns)
                 self._set_eval_policy_mode(mode)
+                # Each policy's episodes on their own: no mixing across modes.
+                self.metrics.delete(EVALUATION_RESULTS, key_error=False)
                 res = super().evaluate(parallel_train_future=parallel_train_future)
                 name = mode if isinstance(mode, str) else f"member_{mode}"
                 results[name] = dict(res.get(ENV_RUNNER_RESULTS, {}))
         finally:
             self._set_eval_policy_mode(None)
-        configured = ENSEMBLE_EVAL if self.config.aggregation == "average" else self.config.aggregation
         results[ENV_RUNNER_RESULTS] = results[configured]
         return results
 

@@ -246,6 +246,8 @@ def test_ippo_is_depo_without_sharing_diversity_or_tsc():
         (dict(use_diversity=False, fusion="extra_loss"), "fusion='extra_loss' has no effect with use_diversity=False"),
         (dict(use_diversity=False, use_dvn=False), "use_dvn=False has no effect"),
         (dict(beta_window=0), "beta_window=0"),
+        (dict(fusion="adaptive_bisector", fusion_beta=3.0), "fusion_beta=3.0 must lie in"),
+        (dict(grad_clip_by="value"), "grad_clip_by='value'"),
     ],
 )
 def test_invalid_ablation_combinations_are_rejected(settings, message):
@@ -258,3 +260,35 @@ def test_ippo_refuses_depo_mechanisms():
     cfg = IPPOConfig().environment(ENV).training(use_diversity=True)
     with pytest.raises(ValueError, match="IPPO trains independent PPO policies: use_diversity"):
         cfg.validate()
+
+
+def test_exploration_off_and_parallel_evaluation_are_rejected():
+    with pytest.raises(ValueError, match="explore=False in the training config"):
+        small_depo_config(env=ENV, k=K).env_runners(explore=False).validate()
+    with pytest.raises(ValueError, match="evaluation_parallel_to_training=True"):
+        small_depo_config(env=ENV, k=K).evaluation(
+            evaluation_interval=1, evaluation_parallel_to_training=True
+        ).validate()
+
+
+def test_use_kl_loss_false_drops_the_kl_term():
+    cfg, learner, eps = build(use_kl_loss=False, kl_coeff=50.0, use_diversity=False)
+    module = module_of(learner)
+    batch = shared_batch(learner, eps)
+    with torch.no_grad():  # members away from the behaviour policies: KL > 0
+        module.actor.net[-1].bias.add_(0.5)
+    task_off, _ = losses(learner, batch)
+    learner.config.get_config_for_module(DEFAULT_MODULE_ID).use_kl_loss = True
+    task_on, _ = losses(learner, batch)
+    assert float(task_on) > float(task_off) + 1.0
+
+
+def test_huge_ratios_on_rows_a_member_skips_do_not_make_nan():
+    cfg, learner, eps = build(use_data_sharing=False)
+    batch = shared_batch(learner, eps)
+    # Behaviour log-probs far below member 0's on rows member 0 does not train on:
+    # pi_0 / pi_i overflows float32 there.
+    others = batch[MEMBER_INDEX_COLUMN] != 0
+    batch[Columns.ACTION_LOGP] = torch.where(others, batch[Columns.ACTION_LOGP] - 200.0, batch[Columns.ACTION_LOGP])
+    g = actor_grad(learner, batch, "task", member=0)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0

@@ -71,7 +71,12 @@ def test_two_iterations_report_every_metric(ray_session, num_env_runners):
     algo = config.build_algo()
     try:
         check_result(algo.train())
-        check_result(algo.train(), evaluated=True)
+        evaluated = algo.train()
+        check_result(evaluated, evaluated=True)
+        # Next iteration: RLlib's evaluation metrics hold the configured
+        # aggregation's episodes only, not a mix of all members and modes.
+        later = algo.train()["evaluation"]["env_runners"]
+        assert later[EPISODE_RETURN_MEAN] == pytest.approx(evaluated["evaluation"][ENSEMBLE_EVAL][EPISODE_RETURN_MEAN])
         # algo.evaluate() on demand, and the training routing is restored afterwards.
         ev = algo.evaluate()
         assert finite(ev[ENSEMBLE_EVAL][EPISODE_RETURN_MEAN])

@@ -149,7 +149,12 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         surrogate = objectives.two_side_clip if config.use_two_side_clip else objectives.ppo_clip
         # rho = pi_k(a|s) / pi_i(a|s), i the behaviour member (Eqs. 9-10).
         logp = objectives.gaussian_log_prob(actions[None], means, log_std)
-        ratio = torch.exp(logp - batch[Columns.ACTION_LOGP].float()[None])
+        # Rows a member does not train on get log-ratio 0, and the log-ratio is
+        # capped at 20: exp() of a huge value would turn the zero gradient of the
+        # clipped surrogate into NaN (0 * inf). Exact for TSC (rho > 1+eps has no
+        # gradient); negligible for PPO's clip.
+        log_ratio = torch.where(weights > 0, logp - batch[Columns.ACTION_LOGP].float()[None], 0.0)
+        ratio = torch.exp(log_ratio.clamp(max=20.0))
         # Task objective, Eq. 18 (Eq. 5 with TSC off), on the shared batch.
         advantages = batch[Postprocessing.ADVANTAGES]
         # (B,) A_{pi_i} shared by all members, or (B, K) with value replay.
@@ -160,7 +165,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         entropy = objectives.gaussian_entropy(fwd_out[LOG_STD])
         entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
         task_loss = -task_surrogate
-        total = task_loss + self.depo_kl_coeffs[module_id] * kl - entropy_coeff * entropy
+        total = task_loss - entropy_coeff * entropy
+        if config.use_kl_loss:
+            total = total + self.depo_kl_coeffs[module_id] * kl
 
         # Critic k on the rows member k collected (or on all rows).
         obs = batch[Columns.OBS].float()
@@ -339,7 +346,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             kl = means[LEARNER_METRICS.index(KL)]
             # PPO's adaptive KL rule, per member.
             coeffs = self.depo_kl_coeffs[module_id]
-            coeffs.data *= torch.where(
+            coeffs.data *= 1.0 if not config.use_kl_loss else torch.where(
                 kl > 2.0 * config.kl_target,
                 torch.full_like(coeffs, 1.5),
                 torch.where(kl < 0.5 * config.kl_target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)),
