@@ -28,7 +28,7 @@ from typing_extensions import Self
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.ppo.ppo import PPO, PPOConfig
-from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core import COMPONENT_LEARNER_GROUP, COMPONENT_RL_MODULE, DEFAULT_MODULE_ID
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.env.env_context import EnvContext
 from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
@@ -466,6 +466,26 @@ class DEPO(PPO):
 
         check_spaces(*probe_env_spaces(self.config))
         super().setup(config)
+
+    @override(Algorithm)
+    def set_state(self, state: Dict) -> None:
+        """RLlib's restore, then every env runner gets the restored weights.
+
+        RLlib 2.61 syncs weights after restoring the learners, but on a fresh
+        restore that sync can be overtaken by the checkpoint's (older) env-runner
+        state, and the first iteration would then sample with initial weights.
+        A state without a weights sequence number forces the update.
+        """
+        super().set_state(state)
+        if COMPONENT_LEARNER_GROUP in state:
+            weights = self.learner_group.get_weights()
+
+            def load(env_runner):
+                env_runner.set_state({COMPONENT_RL_MODULE: weights})
+
+            for group in (self.env_runner_group, self.eval_env_runner_group):
+                if group is not None:
+                    group.foreach_env_runner(load, local_env_runner=group.local_env_runner is not None)
 
     @override(PPO)
     def training_step(self) -> None:
