@@ -21,8 +21,13 @@ setup(
         "gymnasium[mujoco]",
         "numpy",
         "pyyaml",
+        "matplotlib",  # `rllib-depo plot`; brings Pillow for `rllib-depo evaluate --video x.gif`
     ],
-    extras_require={"test": ["pytest>=7", "pytest-timeout"]},
+    extras_require={
+        "test": ["pytest>=7", "pytest-timeout"],
+        "video": ["imageio", "imageio-ffmpeg"],  # `--video x.mp4`
+    },
+    entry_points={"console_scripts": ["rllib-depo=rllib_depo.cli:main"]},
     classifiers=[
         "Programming Language :: Python :: 3",
         "Topic :: Scientific/Engineering :: Artificial Intelligence",

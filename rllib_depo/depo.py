@@ -93,6 +93,14 @@ def member_key(k: int, name: str) -> str:
     return f"member_{k}/{name}"
 
 
+def elite_and_median(member_returns) -> "tuple[int, int]":
+    """Table 3's members: the best one ("elite") and the median one (the lower middle
+    one for even K). NaN returns rank last; ties keep the lower index first."""
+    returns = np.asarray(member_returns, dtype=np.float64)
+    ranked = np.argsort(np.where(np.isnan(returns), -np.inf, returns), kind="stable")
+    return int(ranked[-1]), int(ranked[(len(ranked) - 1) // 2])
+
+
 class DEPOConfig(PPOConfig):
     """Configuration of a DEPO algorithm; PPO's settings plus DEPO's.
 
@@ -173,6 +181,20 @@ class DEPOConfig(PPOConfig):
         if num_envs_per_env_runner is not NotProvided:
             self._num_envs_set_by_user = True
         return super().env_runners(*args, num_envs_per_env_runner=num_envs_per_env_runner, **kwargs)
+
+    @override(AlgorithmConfig)
+    def update_from_dict(self, config_dict: Dict[str, Any]) -> Self:
+        # Dict configs (Tune, YAML tuned examples) follow the same rule as
+        # `.training(num_policies=K)`: one env copy per member unless the user set
+        # num_envs_per_env_runner.
+        super().update_from_dict(config_dict)
+        if "num_envs_per_env_runner" in config_dict:
+            self._num_envs_set_by_user = bool(config_dict.get("_num_envs_set_by_user", True))
+        elif "num_policies" in config_dict and not self._num_envs_set_by_user:
+            k = self.num_policies
+            if isinstance(k, int) and not isinstance(k, bool) and k >= 1:
+                self.num_envs_per_env_runner = k
+        return self
 
     @override(AlgorithmConfig)
     def callbacks(self, *args, on_episode_end=NotProvided, **kwargs) -> Self:
@@ -598,8 +620,7 @@ class DEPO(PPO):
         returns = np.asarray(member_returns, dtype=np.float64)
         if returns.shape != (self.config.num_policies,):
             raise ValueError(f"need {self.config.num_policies} member returns, got {returns.shape}.")
-        ranked = np.argsort(np.where(np.isnan(returns), -np.inf, returns), kind="stable")
-        elite, median = int(ranked[-1]), int(ranked[(len(ranked) - 1) // 2])
+        elite, median = elite_and_median(returns)
 
         def select(module_holder):
             unwrap_module(module_holder).set_selected_members(elite, median)

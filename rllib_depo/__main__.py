@@ -1,0 +1,7 @@
+"""``python -m rllib_depo``: the same as the ``rllib-depo`` console script."""
+
+import sys
+
+from rllib_depo.cli import main
+
+sys.exit(main())

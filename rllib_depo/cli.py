@@ -1,0 +1,255 @@
+"""The ``rllib-depo`` command (also ``python -m rllib_depo``).
+
+    rllib-depo train file tuned_examples/inverted-pendulum-depo.yaml --stop '{"training_iteration": 5}'
+    rllib-depo evaluate ~/ray_results/pendulum-depo/DEPO_.../checkpoint_000004 --episodes 10
+    rllib-depo plot ~/ray_results/hopper-depo ~/ray_results/hopper-ppo -o curves.png
+    rllib-depo keys DEPO
+
+Mistakes in what the user gave (a file, a key, a checkpoint, an env id) print one
+message and exit with status 2; a trial that fails during training exits with 1.
+"""
+
+import argparse
+import os
+import sys
+from typing import List, Optional
+
+from rllib_depo.errors import UserInputError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def _add_train(sub):
+    p = sub.add_parser(
+        "train",
+        help="run an RLlib-style YAML tuned example through Tune",
+        description=(
+            "Run every experiment of an RLlib-style tuned-example YAML file "
+            "(`name: {env, run, stop, config}`) with Ray Tune, printing one progress line "
+            "per iteration: time, env steps, training return, best member, evaluation "
+            "(ensemble) return and mean diversity. Every key is checked before Ray starts."
+        ),
+    )
+    p.add_argument("source", choices=["file"], help="where the experiments come from: `file` (a YAML tuned example)")
+    p.add_argument("path", help="the YAML file, e.g. tuned_examples/inverted-pendulum-depo.yaml")
+    p.add_argument("--stop", help="JSON object of stopping criteria merged over the file's, e.g. '{\"training_iteration\": 5}'")
+    p.add_argument("--config", help="JSON object of config keys merged over the file's, e.g. '{\"num_env_runners\": 0}'")
+    p.add_argument("--storage-path", help="where Tune writes results and checkpoints (default ~/ray_results)")
+    p.add_argument("--checkpoint-freq", type=int, default=0, help="checkpoint every N iterations (default 0: only at the end)")
+    p.add_argument("--num-samples", type=int, default=1, help="trials per experiment; with a seed, trial i uses seed + i (default 1)")
+    p.add_argument("--seed", type=int, help="config seed (overrides the file's)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run of the same experiment name and storage path from its last checkpoints")
+    p.add_argument("--num-cpus", type=int, help="CPUs for a local Ray instance (ignored when RAY_ADDRESS points at a cluster)")
+    p.add_argument("--verbose", type=int, default=0, choices=[0, 1, 2], help="Tune's own console output (default 0: only this command's progress lines)")
+    p.set_defaults(func=cmd_train)
+
+
+def _add_evaluate(sub):
+    p = sub.add_parser(
+        "evaluate",
+        help="run episodes with a saved DEPO / IPPO / PPO checkpoint",
+        description=(
+            "Load a checkpoint in this process (no cluster), run episodes deterministically, print "
+            "mean and std of the return, and optionally write a video of one episode. MuJoCo renders "
+            "offscreen: set MUJOCO_GL=egl (NVIDIA/Mesa EGL) or MUJOCO_GL=osmesa (software) on a "
+            "machine without a display."
+        ),
+    )
+    p.add_argument("checkpoint", help="checkpoint folder (algo.save_to_path() or Tune's checkpoint_NNNNNN)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--aggregation",
+        help="DEPO/IPPO: act as average (Eq. 6), median, elite or voting (Table 3), or `all` for every "
+        "member and aggregation; default: the checkpoint's configured aggregation",
+    )
+    g.add_argument("--member", type=int, help="DEPO/IPPO: act as member K alone")
+    p.add_argument("--explore", action="store_true", help="sample actions instead of acting deterministically")
+    p.add_argument("--seed", type=int, help="env seed (default: the checkpoint config's)")
+    p.add_argument("--video", help="write one episode to this .gif (or .mp4 with imageio-ffmpeg installed)")
+    p.set_defaults(func=cmd_evaluate)
+
+
+def _add_plot(sub):
+    p = sub.add_parser(
+        "plot",
+        help="learning curves from Tune result folders",
+        description=(
+            "Draw return vs env steps (ensemble vs members vs baselines, Fig. 4), mean diversity "
+            "(Figs. 5, 7) and objective similarity cos(g_t, g_d) (Fig. 5) from Tune result folders; "
+            "trials of one folder that differ only in seed are one curve with a shaded spread."
+        ),
+    )
+    p.add_argument("result_dirs", nargs="+", metavar="RESULT_DIR", help="Tune experiment folders (or trial folders)")
+    p.add_argument("-o", "--output", default="learning_curves.png", help="PNG to write (default learning_curves.png)")
+    p.add_argument("--title", help="figure title")
+    p.set_defaults(func=cmd_plot)
+
+
+def _add_keys(sub):
+    p = sub.add_parser("keys", help="list the config keys a tuned example may use for a trainable")
+    p.add_argument("run", help="trainable name, e.g. DEPO, IPPO, PPO")
+    p.set_defaults(func=cmd_keys)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rllib-depo",
+        description="Train, evaluate and plot DEPO (and PPO / IPPO baselines) with Ray RLlib.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,evaluate,plot,keys}")
+    _add_train(sub)
+    _add_evaluate(sub)
+    _add_plot(sub)
+    _add_keys(sub)
+    return parser
+
+
+# ---- commands -----------------------------------------------------------------
+
+
+def _init_ray(num_cpus: Optional[int]):
+    import ray
+
+    address = os.environ.get("RAY_ADDRESS")
+    if address:
+        print(f"Connecting to the Ray cluster at {address}", flush=True)
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+
+
+def cmd_train(args) -> int:
+    from rllib_depo.experiments import load_experiments, parse_json_option, prepare, run_experiment, summarize
+
+    if args.checkpoint_freq < 0:
+        raise UserInputError(f"--checkpoint-freq {args.checkpoint_freq} must be >= 0.")
+    specs = load_experiments(args.path)
+    config_overrides = parse_json_option(args.config, "--config")
+    stop_overrides = parse_json_option(args.stop, "--stop")
+    # Check every experiment of the file before the first one starts.
+    experiments = [
+        prepare(
+            name,
+            spec,
+            args.path,
+            config_overrides=config_overrides,
+            stop_overrides=stop_overrides,
+            seed=args.seed,
+            num_samples=args.num_samples,
+        )
+        for name, spec in specs.items()
+    ]
+    import ray
+
+    _init_ray(args.num_cpus)
+    status = EXIT_OK
+    try:
+        for exp in experiments:
+            grid = run_experiment(
+                exp,
+                storage_path=args.storage_path,
+                checkpoint_freq=args.checkpoint_freq,
+                num_samples=args.num_samples,
+                resume=args.resume,
+                verbose=args.verbose,
+            )
+            for line in summarize(grid):
+                print(line, flush=True)
+            if grid.errors:
+                status = EXIT_FAILED
+    finally:
+        ray.shutdown()
+    return status
+
+
+def cmd_evaluate(args) -> int:
+    from rllib_depo.checkpoint_eval import CheckpointPolicy, check_video_path
+    from rllib_depo.depo import AGGREGATIONS, EVAL_AGGREGATIONS
+
+    if args.episodes < 1:
+        raise UserInputError(f"--episodes {args.episodes} must be >= 1.")
+    if args.aggregation not in (None, "all") + AGGREGATIONS:
+        raise UserInputError(f"--aggregation {args.aggregation!r} is unknown: use one of {', '.join(AGGREGATIONS + ('all',))}.")
+    if args.video:
+        check_video_path(args.video)
+        if not os.environ.get("DISPLAY"):
+            # MuJoCo's default (GLFW) needs a display; EGL renders offscreen.
+            os.environ.setdefault("MUJOCO_GL", "egl")
+    policy = CheckpointPolicy(args.checkpoint, seed=args.seed)
+    try:
+        print(f"{policy.algo_cls.__name__} checkpoint {policy.path} on {policy._config.env}", flush=True)
+        member_runs = []
+        if args.aggregation in ("elite", "median", "all") and policy.is_depo:
+            chosen = policy.chosen_members()
+            if min(chosen.values()) < 0:
+                member_runs = policy.select_members(args.episodes, explore=args.explore)
+                chosen = policy.chosen_members()
+                print(f"no member ranking recorded in the checkpoint; scored the members: elite {chosen['elite']}, median {chosen['median']}")
+            else:
+                print(f"members recorded in the checkpoint: elite {chosen['elite']}, median {chosen['median']}")
+        if args.aggregation == "all":
+            if not policy.is_depo:
+                raise UserInputError("--aggregation all applies to DEPO / IPPO ensembles.")
+            runs = member_runs or [policy.run(args.episodes, member=k, explore=args.explore) for k in range(policy.num_members)]
+            runs += [policy.run(args.episodes, aggregation=a, explore=args.explore) for a in AGGREGATIONS]
+        else:
+            runs = [policy.run(args.episodes, args.aggregation, args.member, args.explore)]
+        names = dict(zip(AGGREGATIONS, EVAL_AGGREGATIONS))
+        for r in runs:
+            label = names.get(r.policy, r.policy)
+            print(f"{label:>10}: return {r.mean:.2f} +- {r.std:.2f} over {len(r.returns)} episodes (mean length {sum(r.lengths) / len(r.lengths):.0f})")
+    finally:
+        policy.close()
+    if args.video:
+        # A second env runner whose env renders (rendering slows every step down).
+        recorder = CheckpointPolicy(args.checkpoint, seed=args.seed, render=True)
+        try:
+            chosen = policy.chosen_members() if policy.is_depo else {}
+            if chosen and min(chosen.values()) >= 0:
+                recorder.module.set_selected_members(**chosen)
+            agg = None if args.aggregation == "all" else args.aggregation
+            rec = recorder.record(args.video, agg, args.member, args.explore)
+        finally:
+            recorder.close()
+        print(f"video of one episode (return {rec.mean:.2f}) written to {args.video}")
+    return EXIT_OK
+
+
+def cmd_plot(args) -> int:
+    from rllib_depo.plotting import plot_results
+
+    out = plot_results(args.result_dirs, args.output, title=args.title)
+    print(f"learning curves written to {out}")
+    return EXIT_OK
+
+
+def cmd_keys(args) -> int:
+    from ray.rllib.algorithms.algorithm import Algorithm
+
+    from rllib_depo.experiments import resolve_trainable, valid_config_keys
+
+    cls = resolve_trainable(args.run)
+    if not (isinstance(cls, type) and issubclass(cls, Algorithm)):
+        raise UserInputError(f"{args.run} is not an RLlib algorithm; its config keys are its own.")
+    defaults = cls.get_default_config().to_dict()
+    for key in valid_config_keys(cls):
+        value = defaults.get(key, defaults.get("_" + key, ""))
+        print(f"{key}: {value!r}")
+    return EXIT_OK
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except UserInputError as e:
+        print(f"rllib-depo {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"rllib-depo {args.command}: interrupted; `rllib-depo train ... --resume` continues a training run.", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

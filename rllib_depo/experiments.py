@@ -1,0 +1,406 @@
+"""RLlib-style YAML tuned examples: load, check every key, and run them through Tune.
+
+The format is the one RLlib's removed ``rllib train file`` command read::
+
+    hopper-depo:                 # experiment name (Tune's folder name)
+        env: Hopper-v5           # gymnasium id or an id registered with ray.tune.register_env
+        run: DEPO                # any registered trainable: DEPO, IPPO, PPO, SAC, ...
+        stop:                    # Tune stopping criteria; nested keys as a/b or as a mapping
+            num_env_steps_sampled_lifetime: 50000000
+        config:                  # keys of the algorithm's config (``AlgorithmConfig.to_dict()``)
+            num_policies: 5
+            lr: 0.0001
+            model_config: {fcnet_hiddens: [256, 256]}
+
+RLlib's ``update_from_dict`` accepts any key silently, so a typo would train with
+the default instead. Here an unknown config or stop key is an error naming the
+key, the file and the nearest valid key, raised before Ray starts.
+"""
+
+import copy
+import difflib
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+import yaml
+
+from rllib_depo.errors import UserInputError
+
+# Top-level keys of one experiment in a tuned-example file.
+EXPERIMENT_KEYS = ("env", "run", "stop", "config")
+
+# Config keys this loader translates: the new API stack's network settings live in
+# ``model_config`` (`.rl_module(model_config=...)`); the old stack's ``model`` is ignored there.
+_RENAMED_CONFIG_KEYS = {"model_config": "_model_config"}
+_REJECTED_CONFIG_KEYS = {
+    "model": "`model` configures the old API stack's ModelV2 and is ignored on the new "
+    "stack DEPO and RLlib 2.61 use; put network settings under `model_config` "
+    "(e.g. model_config: {fcnet_hiddens: [256, 256], fcnet_activation: relu})",
+}
+
+# Stopping criteria: Tune compares result[key] >= value after flattening with "/".
+# Scalars at the top of every RLlib result, then nested families (k = member index).
+_TOP_LEVEL_STOP_KEYS = (
+    "training_iteration",
+    "time_total_s",
+    "time_this_iter_s",
+    "time_since_restore",
+    "iterations_since_restore",
+    "num_env_steps_sampled_lifetime",
+    "num_training_step_calls_per_iteration",
+)
+_RETURN_STATS = ("episode_return_mean", "episode_return_max", "episode_return_min", "episode_len_mean", "episode_len_max", "episode_len_min")
+_ENV_RUNNER_STATS = _RETURN_STATS + ("num_episodes", "num_episodes_lifetime", "num_env_steps_sampled", "num_env_steps_sampled_lifetime")
+_EVAL_GROUPS = ("env_runners", "ensemble", "median", "elite", "voting")
+_STOP_KEY_PATTERNS = (
+    re.compile(r"env_runners/(%s)" % "|".join(_ENV_RUNNER_STATS)),
+    re.compile(r"env_runners/member_\d+/(episode_return_mean|num_env_steps_sampled)"),
+    re.compile(r"evaluation/(%s|member_\d+)/(%s)" % ("|".join(_EVAL_GROUPS), "|".join(_RETURN_STATS))),
+    re.compile(r"learners/[^/]+/[A-Za-z0-9_]+"),
+    re.compile(r"learners/[^/]+/member_\d+/[A-Za-z0-9_]+"),
+)
+
+
+def _example_stop_keys() -> List[str]:
+    """Concrete stop keys (member 0 standing for every k) for "did you mean" hints."""
+    keys = list(_TOP_LEVEL_STOP_KEYS)
+    keys += [f"env_runners/{s}" for s in _ENV_RUNNER_STATS]
+    keys += ["env_runners/member_0/episode_return_mean", "env_runners/member_0/num_env_steps_sampled"]
+    keys += [f"evaluation/{g}/{s}" for g in _EVAL_GROUPS + ("member_0",) for s in _RETURN_STATS]
+    keys += [
+        "learners/default_policy/diversity_reward_mean",
+        "learners/default_policy/objective_similarity",
+        "learners/__all_modules__/num_env_steps_trained_lifetime",
+    ]
+    return keys
+
+
+def nearest(word: str, candidates) -> Optional[str]:
+    """The closest candidate to ``word`` (difflib ratio), or None when nothing is close."""
+    match = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.5)
+    return match[0] if match else None
+
+
+def _did_you_mean(word: str, candidates) -> str:
+    guess = nearest(word, candidates)
+    return f" Did you mean {guess!r}?" if guess else ""
+
+
+@dataclass
+class Experiment:
+    """One ``name: {env, run, stop, config}`` entry, checked and ready for Tune."""
+
+    name: str
+    run: str
+    env: Any
+    stop: Dict[str, Any]
+    config: Dict[str, Any]
+    source: str = "<dict>"
+    trainable: Any = field(default=None, repr=False)
+
+
+# ---- loading ------------------------------------------------------------------
+
+
+def load_experiments(path: str) -> Dict[str, Dict[str, Any]]:
+    """Parse a tuned-example YAML file into ``{name: {env, run, stop, config}}``."""
+    if not os.path.exists(path):
+        raise UserInputError(f"tuned-example file {path!r} does not exist. Give the path of a YAML file, e.g. tuned_examples/inverted-pendulum-depo.yaml.")
+    if os.path.isdir(path):
+        raise UserInputError(f"{path!r} is a directory; give one YAML file (e.g. {os.path.join(path, 'hopper-depo.yaml')}).")
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        raise UserInputError(f"{path} is not valid YAML: {e}") from None
+    if not isinstance(data, dict) or not data:
+        raise UserInputError(
+            f"{path} must map experiment names to {{env, run, stop, config}} (RLlib's tuned-example "
+            f"format), e.g.\n  my-run:\n    env: Hopper-v5\n    run: DEPO\n    stop: {{training_iteration: 10}}\n    config: {{}}\ngot {type(data).__name__}."
+        )
+    for name, spec in data.items():
+        if not isinstance(spec, dict):
+            raise UserInputError(f"{path}: experiment {name!r} must be a mapping with keys {EXPERIMENT_KEYS}; got {spec!r}.")
+        for key in spec:
+            if key not in EXPERIMENT_KEYS:
+                raise UserInputError(
+                    f"{path}: experiment {name!r} has unknown key {key!r}; an experiment has keys "
+                    f"{EXPERIMENT_KEYS}.{_did_you_mean(str(key), EXPERIMENT_KEYS)}"
+                )
+        if "run" not in spec:
+            raise UserInputError(f"{path}: experiment {name!r} needs `run:` (the trainable, e.g. DEPO, IPPO or PPO).")
+        for key in ("stop", "config"):
+            if spec.get(key) is not None and not isinstance(spec[key], dict):
+                raise UserInputError(f"{path}: {name}.{key} must be a mapping; got {spec[key]!r}.")
+    return data
+
+
+def parse_json_option(text: Optional[str], option: str) -> Dict[str, Any]:
+    """``--stop`` / ``--config`` values: a JSON object (or YAML flow mapping)."""
+    if text is None:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise UserInputError(f"{option} {text!r} is neither JSON nor YAML: {e}") from None
+    if not isinstance(value, dict):
+        raise UserInputError(f"{option} must be a JSON object such as '{{\"training_iteration\": 5}}'; got {text!r}.")
+    return value
+
+
+def flatten_stop(stop: Dict[str, Any], prefix: str = "") -> Dict[str, Any]:
+    """Nested stop mappings become Tune's "a/b" keys."""
+    flat = {}
+    for key, value in stop.items():
+        full = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(flatten_stop(value, full + "/"))
+        else:
+            flat[full] = value
+    return flat
+
+
+# ---- trainables and keys ------------------------------------------------------
+
+
+def resolve_trainable(name: str, source: str = "<command line>"):
+    """The trainable class registered under ``name`` (DEPO, IPPO, PPO, ...)."""
+    import rllib_depo  # noqa: F401  (registers "DEPO" and "IPPO" with Tune)
+    from ray.rllib.algorithms.registry import ALGORITHMS
+    from ray.tune.registry import TRAINABLE_CLASS, _global_registry, get_trainable_cls
+
+    if not isinstance(name, str):
+        raise UserInputError(f"{source}: `run: {name!r}` must be the name of a registered trainable (DEPO, IPPO, PPO, ...).")
+    if _global_registry.contains(TRAINABLE_CLASS, name):
+        return get_trainable_cls(name)
+    if name in ALGORITHMS:
+        return ALGORITHMS[name]()[0]
+    known = ["DEPO", "IPPO"] + sorted(ALGORITHMS)
+    raise UserInputError(
+        f"{source}: `run: {name}` is not a registered trainable.{_did_you_mean(name, known)} "
+        f"Known RLlib algorithms: {', '.join(known)}; register others with ray.tune.register_trainable."
+    )
+
+
+def valid_config_keys(algo_cls) -> List[str]:
+    """Every key ``update_from_dict`` understands for ``algo_cls``'s config."""
+    config = algo_cls.get_default_config()
+    keys = {k for k in config.to_dict() if not k.startswith("_")}
+    keys |= {config._translate_special_keys(k, warn_deprecated=False) for k in list(keys)}
+    keys |= set(_RENAMED_CONFIG_KEYS)
+    keys -= set(_REJECTED_CONFIG_KEYS)
+    return sorted(keys)
+
+
+def _check_config_keys(config: Dict[str, Any], valid: List[str], where: str) -> None:
+    valid_set = set(valid)
+    for key, value in config.items():
+        if key in _REJECTED_CONFIG_KEYS:
+            raise UserInputError(f"{where}: config key {key!r}: {_REJECTED_CONFIG_KEYS[key]}.")
+        if key not in valid_set:
+            raise UserInputError(
+                f"{where}: unknown config key {key!r}.{_did_you_mean(key, valid)} RLlib would "
+                "accept it silently and train with the default; `rllib-depo keys RUN` lists "
+                "the valid keys."
+            )
+        if key == "evaluation_config" and isinstance(value, dict):
+            _check_config_keys(value, valid, f"{where} (evaluation_config)")
+
+
+def check_stop_keys(stop: Dict[str, Any], where: str) -> None:
+    for key, value in stop.items():
+        if key == "timesteps_total":
+            raise UserInputError(
+                f"{where}: stop key 'timesteps_total' is not reported by RLlib 2.61's new API "
+                "stack; use 'num_env_steps_sampled_lifetime'."
+            )
+        if key not in _TOP_LEVEL_STOP_KEYS and not any(p.fullmatch(key) for p in _STOP_KEY_PATTERNS):
+            raise UserInputError(
+                f"{where}: unknown stop key {key!r}.{_did_you_mean(key, _example_stop_keys())} Tune "
+                "would only warn and train until another criterion stops it. Valid keys are result "
+                f"metrics such as {', '.join(_TOP_LEVEL_STOP_KEYS[:3])}, env_runners/episode_return_mean, "
+                "evaluation/ensemble/episode_return_mean."
+            )
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise UserInputError(f"{where}: stop value {key}: {value!r} must be a number.")
+
+
+def _first_variant(value):
+    """A concrete config with every ``grid_search`` replaced by its first value, for checks."""
+    if isinstance(value, dict):
+        if set(value) == {"grid_search"} and isinstance(value["grid_search"], list) and value["grid_search"]:
+            return _first_variant(value["grid_search"][0])
+        return {k: _first_variant(v) for k, v in value.items()}
+    return value
+
+
+def _to_update_dict(config: Dict[str, Any]) -> Dict[str, Any]:
+    return {_RENAMED_CONFIG_KEYS.get(k, k): v for k, v in config.items()}
+
+
+def prepare(
+    name: str,
+    spec: Dict[str, Any],
+    source: str,
+    *,
+    config_overrides: Optional[Dict[str, Any]] = None,
+    stop_overrides: Optional[Dict[str, Any]] = None,
+    seed: Optional[int] = None,
+    num_samples: int = 1,
+) -> Experiment:
+    """Check one experiment completely (keys, values, env, spaces) before any work starts."""
+    trainable = resolve_trainable(spec["run"], f"{source}: {name}")
+    config = dict(spec.get("config") or {})
+    config.update(config_overrides or {})
+    env = spec.get("env", config.pop("env", None))
+    if env is None:
+        raise UserInputError(f"{source}: experiment {name!r} needs `env:` (e.g. env: Hopper-v5).")
+    stop = flatten_stop(dict(spec.get("stop") or {}))
+    stop.update(flatten_stop(stop_overrides or {}))
+    check_stop_keys(stop, f"{source}: {name}.stop")
+    if not isinstance(num_samples, int) or num_samples < 1:
+        raise UserInputError(f"--num-samples {num_samples!r} must be an integer >= 1.")
+    if seed is not None:
+        config["seed"] = seed
+    if num_samples > 1 and isinstance(config.get("seed"), int):
+        # One trial per seed: seed, seed + 1, ... (seeds never repeat across samples).
+        config["seed"] = {"grid_search": [config["seed"] + i for i in range(num_samples)]}
+
+    from ray.rllib.algorithms.algorithm import Algorithm
+
+    if isinstance(trainable, type) and issubclass(trainable, Algorithm):
+        _check_config_keys(config, valid_config_keys(trainable), f"{source}: {name}.config")
+        check = trainable.get_default_config()
+        try:
+            check.update_from_dict(_to_update_dict(_first_variant(config)))
+            check.environment(env)
+            check.validate()
+            preflight_env(trainable, check)
+        except UserInputError:
+            raise
+        except (ValueError, TypeError, KeyError) as e:
+            raise UserInputError(f"{source}: {name}: {e}") from None
+    return Experiment(name=name, run=spec["run"], env=env, stop=stop, config=_to_update_dict(config), source=source, trainable=trainable)
+
+
+def preflight_env(algo_cls, config) -> None:
+    """Make one env copy (unknown ids fail here, not in an actor) and check DEPO's spaces."""
+    from rllib_depo.depo import DEPO, probe_env_spaces
+
+    env = config.env
+    if isinstance(env, str):
+        import gymnasium as gym
+        from ray.tune.registry import ENV_CREATOR, _global_registry
+
+        if not _global_registry.contains(ENV_CREATOR, env):
+            try:
+                gym.spec(env)
+            except gym.error.Error as e:
+                ids = list(gym.envs.registry)
+                raise UserInputError(
+                    f"env {env!r} does not exist: {e}.{_did_you_mean(env, ids)} Use a gymnasium id "
+                    "(MuJoCo tasks: `pip install \"gymnasium[mujoco]\"`, ids like Hopper-v5) or register "
+                    "the env with ray.tune.register_env."
+                ) from None
+    spaces = probe_env_spaces(config)
+    if issubclass(algo_cls, DEPO):
+        from rllib_depo.torch.depo_torch_rl_module import check_spaces
+
+        check_spaces(*spaces)
+
+
+# ---- running ------------------------------------------------------------------
+
+
+def progress_callback():
+    """A Tune callback printing one line per training iteration of every trial."""
+    from ray.tune import Callback
+
+    from rllib_depo.depo import DIVERSITY_REWARD_MEAN, ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
+
+    class _Progress(Callback):
+        def on_trial_result(self, iteration, trials, trial, result, **info):
+            runners = result.get("env_runners", {}) or {}
+            members = [v for k, v in runners.items() if re.fullmatch(r"member_\d+/" + EPISODE_RETURN_MEAN, k)]
+            ev = result.get("evaluation", {}) or {}
+            ensemble = (ev.get(ENSEMBLE_EVAL) or ev.get("env_runners") or {}).get(EPISODE_RETURN_MEAN)
+            learner = (result.get("learners", {}) or {}).get("default_policy", {}) or {}
+            parts = [
+                f"{trial.trial_id} iter {result.get('training_iteration', 0):4d}",
+                f"{result.get('time_total_s', 0.0):7.1f} s",
+                f"env steps {result.get('num_env_steps_sampled_lifetime', 0):9.0f}",
+                f"return {_fmt(runners.get(EPISODE_RETURN_MEAN))}",
+            ]
+            if members:
+                parts.append(f"best member {_fmt(max(members))}")
+            if ensemble is not None:
+                parts.append(f"eval {'ensemble' if ENSEMBLE_EVAL in ev else 'return'} {_fmt(ensemble)}")
+            if DIVERSITY_REWARD_MEAN in learner:
+                parts.append(f"diversity {learner[DIVERSITY_REWARD_MEAN]:.4g}")
+            print("  ".join(parts), flush=True)
+
+    return _Progress()
+
+
+def _fmt(x) -> str:
+    return "     n/a" if x is None else f"{x:8.1f}"
+
+
+def run_experiment(
+    exp: Experiment,
+    *,
+    storage_path: Optional[str] = None,
+    checkpoint_freq: int = 0,
+    num_samples: int = 1,
+    resume: bool = False,
+    verbose: int = 0,
+):
+    """Run (or, with ``resume``, continue) one experiment with Tune; returns the ResultGrid."""
+    from ray import tune
+
+    storage_path = os.path.abspath(os.path.expanduser(storage_path or "~/ray_results"))
+    exp_dir = os.path.join(storage_path, exp.name)
+    if resume and tune.Tuner.can_restore(exp_dir):
+        print(f"Resuming {exp.name} from {exp_dir}", flush=True)
+        tuner = tune.Tuner.restore(exp_dir, trainable=exp.run, resume_unfinished=True, resume_errored=True)
+        return tuner.fit()
+    param_space = dict(exp.config)
+    param_space["env"] = exp.env
+    samples = 1 if isinstance(param_space.get("seed"), dict) else num_samples
+    tuner = tune.Tuner(
+        exp.run,
+        param_space=param_space,
+        tune_config=tune.TuneConfig(num_samples=samples),
+        run_config=tune.RunConfig(
+            name=exp.name,
+            storage_path=storage_path,
+            stop=exp.stop,
+            verbose=verbose,
+            callbacks=[progress_callback()],
+            checkpoint_config=tune.CheckpointConfig(checkpoint_frequency=checkpoint_freq, checkpoint_at_end=True),
+        ),
+    )
+    print(f"Running {exp.name} ({exp.run} on {exp.env}); results in {exp_dir}", flush=True)
+    return tuner.fit()
+
+
+def summarize(grid) -> List[str]:
+    """One line per trial: its final iteration, return and checkpoint."""
+    lines = []
+    for result in grid:
+        metrics = result.metrics or {}
+        ckpt = result.checkpoint.path if result.checkpoint else "none"
+        state = f"ERROR: {type(result.error).__name__}: {result.error}" if result.error else "ok"
+        lines.append(
+            f"{os.path.basename(result.path)}: {state}; iteration {metrics.get('training_iteration')}, "
+            f"env steps {metrics.get('num_env_steps_sampled_lifetime')}, "
+            f"return {metrics.get('env_runners', {}).get('episode_return_mean')}; checkpoint {ckpt}"
+        )
+    return lines
