@@ -116,7 +116,8 @@ def _init_ray(num_cpus: Optional[int]):
         print(f"Connecting to the Ray cluster at {address}", flush=True)
         ray.init(address=address, log_to_driver=False)
     else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+        # address="local": a new local instance even if another one runs on this machine.
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
 
 
 def cmd_train(args) -> int:

@@ -116,7 +116,10 @@ def load_experiments(path: str) -> Dict[str, Dict[str, Any]]:
         with open(path) as f:
             data = yaml.safe_load(f)
     except yaml.YAMLError as e:
-        raise UserInputError(f"{path} is not valid YAML: {e}") from None
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise UserInputError(f"{path} is not valid YAML: {problem}{where}.") from None
     if not isinstance(data, dict) or not data:
         raise UserInputError(
             f"{path} must map experiment names to {{env, run, stop, config}} (RLlib's tuned-example "
@@ -277,6 +280,7 @@ def prepare(
 
     if isinstance(trainable, type) and issubclass(trainable, Algorithm):
         _check_config_keys(config, valid_config_keys(trainable), f"{source}: {name}.config")
+        check_env_exists(env)
         check = trainable.get_default_config()
         try:
             check.update_from_dict(_to_update_dict(_first_variant(config)))
@@ -290,11 +294,8 @@ def prepare(
     return Experiment(name=name, run=spec["run"], env=env, stop=stop, config=_to_update_dict(config), source=source, trainable=trainable)
 
 
-def preflight_env(algo_cls, config) -> None:
-    """Make one env copy (unknown ids fail here, not in an actor) and check DEPO's spaces."""
-    from rllib_depo.depo import DEPO, probe_env_spaces
-
-    env = config.env
+def check_env_exists(env) -> None:
+    """An env id that neither gymnasium nor Tune knows is an error naming the nearest id."""
     if isinstance(env, str):
         import gymnasium as gym
         from ray.tune.registry import ENV_CREATOR, _global_registry
@@ -309,6 +310,13 @@ def preflight_env(algo_cls, config) -> None:
                     "(MuJoCo tasks: `pip install \"gymnasium[mujoco]\"`, ids like Hopper-v5) or register "
                     "the env with ray.tune.register_env."
                 ) from None
+
+
+def preflight_env(algo_cls, config) -> None:
+    """Make one env copy (so it fails here, not in an actor) and check DEPO's spaces."""
+    from rllib_depo.depo import DEPO, probe_env_spaces
+
+    check_env_exists(config.env)
     spaces = probe_env_spaces(config)
     if issubclass(algo_cls, DEPO):
         from rllib_depo.torch.depo_torch_rl_module import check_spaces

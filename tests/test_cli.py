@@ -1,0 +1,250 @@
+"""The command line and the tuned examples: every file builds, the small one trains
+through the CLI, evaluate/plot work on its real output, bad input is one message."""
+
+import glob
+import json
+import math
+import os
+import pickle
+import re
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from rllib_depo.cli import EXIT_USAGE, main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TUNED = os.path.join(ROOT, "tuned_examples")
+SMALL = os.path.join(TUNED, "inverted-pendulum-depo.yaml")
+MUJOCO_FILES = sorted(f for f in glob.glob(os.path.join(TUNED, "*.yaml")) if f != SMALL)
+
+# The paper's Table 6 (lr, lambda, SGD epochs per env), typed in from the paper.
+TABLE6 = {
+    "HalfCheetah": (3e-4, 0.95, 30),
+    "Ant": (1e-4, 0.95, 20),
+    "Walker2d": (2e-4, 1.0, 20),
+    "Hopper": (1e-4, 1.0, 20),
+    "Humanoid": (1e-4, 0.95, 20),
+}
+
+
+def run_cli(*args, timeout=600):
+    """The CLI as a user runs it: a new process, its exit code, stdout and stderr."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("RAY_ADDRESS", None)
+    p = subprocess.run(
+        [sys.executable, "-m", "rllib_depo", *args], capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT
+    )
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_there_is_a_depo_ppo_and_ippo_file_per_paper_env():
+    names = {os.path.basename(f) for f in MUJOCO_FILES}
+    expected = {f"{env.lower()}-{kind}.yaml" for env in TABLE6 for kind in ("depo", "ppo", "ippo")}
+    assert names == expected
+
+
+def test_tuned_examples_are_what_generate_py_writes(tmp_path):
+    sys.path.insert(0, TUNED)
+    try:
+        import generate
+    finally:
+        sys.path.remove(TUNED)
+    generate.write_all(str(tmp_path))
+    for f in MUJOCO_FILES:
+        with open(f) as a, open(tmp_path / os.path.basename(f)) as b:
+            assert a.read() == b.read(), f"{f} was edited by hand; edit tuned_examples/generate.py"
+
+
+@pytest.mark.parametrize("path", MUJOCO_FILES, ids=os.path.basename)
+def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, path):
+    from rllib_depo.experiments import load_experiments, prepare
+
+    (name, spec), = load_experiments(path).items()
+    env = spec["env"].split("-")[0]
+    lr, lam, epochs = TABLE6[env]
+    with open(path) as f:
+        header = f.read().split(f"{name}:")[0]
+    assert "5e7 env steps" in header and ("Table 1" in header or "Fig. 1" in header)
+    assert spec["stop"] == {"num_env_steps_sampled_lifetime": 50_000_000}
+    exp = prepare(name, spec, path)
+    # Build it as the file says, with the 10 + 1 env runners swapped for the local one.
+    config = exp.trainable.get_default_config().update_from_dict(
+        dict(exp.config, env=exp.env, num_env_runners=0, evaluation_num_env_runners=0)
+    )
+    assert (config.lr, config.lambda_, config.num_epochs) == (lr, lam, epochs)
+    assert (config.train_batch_size, config.minibatch_size, config.gamma, config.grad_clip) == (10000, 1024, 0.99, 10.0)
+    assert config.num_envs_per_env_runner * config.rollout_fragment_length * 10 == 10000  # Table 7: 10 workers x 200
+    assert config.model_config["fcnet_hiddens"] == [256, 256]
+    algo = config.build_algo()
+    try:
+        module = algo.get_module()
+        if exp.run in ("DEPO", "IPPO"):
+            assert module.num_members == 5
+            assert config.tau == 0.005
+        else:
+            assert exp.run == "PPO"
+        weights = [p for p in module.parameters() if p.dim() >= 2]
+        assert any(p.shape[-1] == 256 for p in weights)
+    finally:
+        algo.stop()
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """One iteration of the small tuned example through the CLI, in its own process."""
+    storage = tmp_path_factory.mktemp("cli_results")
+    code, out, err = run_cli("train", "file", SMALL, "--stop", '{"training_iteration": 1}', "--storage-path", str(storage), "--num-cpus", "2")
+    return storage, code, out, err
+
+
+def test_small_example_trains_through_the_cli(small_run):
+    storage, code, out, err = small_run
+    assert code == 0, err[-3000:]
+    line = next(l for l in out.splitlines() if re.search(r"iter\s+1\b", l))
+    assert "env steps      2000" in line and "best member" in line and "diversity" in line, line
+    (trial,) = glob.glob(str(storage / "inverted-pendulum-depo" / "DEPO_*"))
+    with open(os.path.join(trial, "result.json")) as f:
+        results = [json.loads(l) for l in f if l.strip()]
+    assert [r["training_iteration"] for r in results] == [1]
+    assert results[0]["config"]["num_policies"] == 5 and results[0]["config"]["lr"] == 3e-4
+    assert glob.glob(os.path.join(trial, "checkpoint_*", "rllib_checkpoint.json"))
+
+
+def _checkpoint(small_run):
+    storage = small_run[0]
+    (ckpt,) = glob.glob(str(storage / "inverted-pendulum-depo" / "DEPO_*" / "checkpoint_*"))
+    return ckpt
+
+
+def test_evaluate_prints_finite_returns_for_every_policy(small_run):
+    code, out, err = run_cli("evaluate", _checkpoint(small_run), "--episodes", "2", "--aggregation", "all")
+    assert code == 0, err[-3000:]
+    returns = dict(re.findall(r"^\s*(\S+): return (\S+) \+-", out, flags=re.M))
+    assert set(returns) == {f"member_{k}" for k in range(5)} | {"ensemble", "median", "elite", "voting"}, out
+    assert all(math.isfinite(float(v)) and float(v) > 0 for v in returns.values()), returns
+    # The elite member is the best-scoring member (scored here: the checkpoint never evaluated).
+    elite = int(re.search(r"elite (\d+)", out).group(1))
+    members = [float(returns[f"member_{k}"]) for k in range(5)]
+    assert members[elite] == max(members)
+    assert float(returns["elite"]) == pytest.approx(members[elite])
+
+
+def _can_render():
+    code = "import gymnasium as g; e = g.make('InvertedPendulum-v5', render_mode='rgb_array'); e.reset(); assert e.render().any()"
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == 0
+
+
+def test_evaluate_one_member_and_write_a_gif(small_run, tmp_path):
+    if not _can_render():
+        pytest.skip("MuJoCo cannot render offscreen here (needs EGL or OSMesa)")
+    gif = tmp_path / "episode.gif"
+    code, out, err = run_cli("evaluate", _checkpoint(small_run), "--episodes", "1", "--member", "2", "--video", str(gif))
+    assert code == 0, err[-3000:]
+    assert re.search(r"member_2: return [0-9.]+", out), out
+    from PIL import Image
+
+    img = Image.open(gif)
+    length = int(re.search(r"mean length (\d+)", out).group(1))
+    assert img.n_frames >= 2 and img.size[0] > 0
+    assert img.n_frames <= length + 1  # one frame per step (plus the reset) at most
+    assert len(set(img.convert("L").getdata())) > 1  # not a blank frame
+
+
+def test_plot_writes_a_png_from_the_cli_run(small_run, tmp_path):
+    png = tmp_path / "curves.png"
+    code, out, err = run_cli("plot", str(small_run[0] / "inverted-pendulum-depo"), "-o", str(png))
+    assert code == 0, err[-3000:]
+    with open(png, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    assert png.stat().st_size > 10_000
+
+
+# ---- bad input: one message, exit status 2, before Ray starts -----------------
+
+
+def _write(tmp_path, text, name="exp.yaml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+GOOD = "exp:\n  env: Pendulum-v1\n  run: DEPO\n  stop: {training_iteration: 1}\n  config: {num_policies: 2, train_batch_size: 200, minibatch_size: 100}\n"
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        (GOOD.replace("num_policies", "num_polices"), ["unknown config key 'num_polices'", "Did you mean 'num_policies'", "exp.yaml"]),
+        (GOOD.replace("training_iteration", "training_iterations"), ["unknown stop key 'training_iterations'", "Did you mean 'training_iteration'"]),
+        (GOOD.replace("stop: {training_iteration: 1}", "stop: {env_runners: {episode_reward_mean: 10}}"), ["env_runners/episode_reward_mean", "env_runners/episode_return_mean"]),
+        (GOOD.replace("Pendulum-v1", "Hoper-v5"), ["env 'Hoper-v5' does not exist", "Hopper-v5"]),
+        (GOOD.replace("run: DEPO", "run: DEPOO"), ["`run: DEPOO` is not a registered trainable", "Did you mean 'DEPO'"]),
+        (GOOD.replace("Pendulum-v1", "CartPole-v1"), ["continuous (Box) action space", "Discrete(2)"]),
+        (GOOD.replace("num_policies: 2", "num_policies: 0"), ["num_policies=0", "K >= 1"]),
+        (GOOD.replace("num_policies: 2", "num_policies: 2, model: {fcnet_hiddens: [8]}"), ["'model'", "model_config"]),
+        (GOOD.replace("  run: DEPO\n", "  run: DEPO\n  confg: {}\n"), ["unknown key 'confg'", "Did you mean 'config'"]),
+        ("exp: [1, 2\n", ["is not valid YAML"]),
+        ("- just a list\n", ["must map experiment names"]),
+    ],
+    ids=["config-key", "stop-key", "nested-stop-key", "env", "run", "action-space", "K", "old-model-key", "experiment-key", "bad-yaml", "not-a-mapping"],
+)
+def test_bad_tuned_example_is_one_clear_message(tmp_path, capsys, text, expected):
+    assert main(["train", "file", _write(tmp_path, text)]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    for piece in expected:
+        assert piece in err, err
+    assert err.startswith("rllib-depo train: error: ") and "Traceback" not in err
+
+
+def test_bad_command_line_values(tmp_path, capsys):
+    good = _write(tmp_path, GOOD)
+    assert main(["train", "file", str(tmp_path / "missing.yaml")]) == EXIT_USAGE
+    assert "missing.yaml' does not exist" in capsys.readouterr().err
+    assert main(["train", "file", good, "--config", '{"lr": 1e-3, "num_epoch": 3}']) == EXIT_USAGE
+    assert "'num_epoch'" in capsys.readouterr().err
+    assert main(["train", "file", good, "--stop", "not json ["]) == EXIT_USAGE
+    assert "--stop" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path / "nope")]) == EXIT_USAGE
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path)]) == EXIT_USAGE
+    assert "not an RLlib algorithm checkpoint" in capsys.readouterr().err
+    assert main(["plot", str(tmp_path / "nope"), "-o", str(tmp_path / "x.png")]) == EXIT_USAGE
+    assert "nope" in capsys.readouterr().err
+
+
+def test_checkpoint_of_another_algorithm_is_refused(ray_session, tmp_path, capsys):
+    from ray.rllib.algorithms.dqn import DQNConfig
+
+    algo = DQNConfig().environment("CartPole-v1").env_runners(num_env_runners=0).build_algo()
+    try:
+        path = algo.save_to_path(str(tmp_path / "dqn"))
+    finally:
+        algo.stop()
+    assert main(["evaluate", path]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "checkpoint of DQN, not of DEPO, IPPO or PPO" in err
+
+
+def test_errors_exit_2_without_traceback_in_a_real_process(tmp_path):
+    code, out, err = run_cli("train", "file", _write(tmp_path, GOOD), "--config", '{"tua": 0.1}')
+    assert code == EXIT_USAGE
+    assert "Did you mean 'tau'" in err and "Traceback" not in err
+
+
+def test_every_option_is_documented_in_help():
+    import argparse
+
+    from rllib_depo.cli import build_parser
+
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    assert set(sub.choices) == {"train", "evaluate", "plot", "keys"}
+    for name, parser in sub.choices.items():
+        for action in parser._actions:
+            if not isinstance(action, argparse._HelpAction):
+                assert action.help and len(action.help) > 10, (name, action.dest)
+    code, out, _ = run_cli("evaluate", "--help", timeout=120)
+    assert code == 0 and "--aggregation" in out and "MUJOCO_GL" in out
