@@ -23,6 +23,7 @@ of rows (Osband et al. 2016).
 
 from typing import Any, Dict, List, Optional
 
+import numpy as np
 import torch
 
 from ray.rllib.connectors.connector_v2 import ConnectorV2
@@ -39,6 +40,63 @@ DIV_ADVANTAGES = "depo_div_advantages"
 DIV_VALUE_TARGETS = "depo_div_value_targets"
 # (N, K) bool: row b is in member k's bootstrap subset ("w/ Mask" ablation).
 BOOTSTRAP_MASK = "depo_bootstrap_mask"
+
+
+def _kinds(x: torch.Tensor) -> str:
+    """Which non-finite values ``x`` holds: "inf", "-inf", "NaN", joined by "/"."""
+    found = [
+        name
+        for name, hit in (("inf", x == float("inf")), ("-inf", x == float("-inf")), ("NaN", torch.isnan(x)))
+        if bool(hit.any())
+    ]
+    return "/".join(found)
+
+
+def check_finite_inputs(obs: torch.Tensor, rewards: torch.Tensor, member: torch.Tensor, episodes=None) -> None:
+    """Raises a ValueError naming the member and the quantity if a reward or observation is inf/NaN.
+
+    One inf or NaN reward makes the GAE of its whole trajectory non-finite, and
+    through advantage standardisation over the shared batch every member's
+    update; the learner would then skip every update. DEPO stops instead,
+    before the update, so the weights are never touched. With ``episodes`` the
+    message also gives the first bad timestep and its episode.
+    """
+    for name, values in (("rewards", rewards), ("observations", obs)):
+        if bool(torch.isfinite(values).all()):
+            continue
+        bad_rows = ~torch.isfinite(values.reshape(values.shape[0], -1)).all(dim=1)
+        parts = []
+        for k in torch.unique(member[bad_rows]).tolist():
+            rows = bad_rows & (member == k)
+            parts.append(
+                f"member {k}'s {name} contain {_kinds(values[rows])} at {int(rows.sum())} of its "
+                f"{int((member == k).sum())} rows"
+            )
+        where = _first_bad_step(name, episodes)
+        raise ValueError(
+            f"DEPO stopped before the update: {'; '.join(parts)} in this iteration's batch{where}. "
+            f"A non-finite {name[:-1]} makes the advantages of every member NaN (they share the "
+            "batch), so no update was made and the weights are unchanged. Fix the env (e.g. bound "
+            "the reward with gymnasium.wrappers.ClipReward / TransformReward, or end the episode "
+            "before the simulation diverges)."
+        )
+
+
+def _first_bad_step(name: str, episodes) -> str:
+    """`` (first at timestep t of episode <id>)`` for the first non-finite value, or "".
+
+    t counts the episode's actions from 0: reward t follows action t; observation t precedes it.
+    """
+    for ep in episodes or []:
+        try:
+            values = ep.get_rewards() if name == "rewards" else ep.get_observations()
+            values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+        except Exception:  # Not a plain single-agent episode: no location.
+            return ""
+        bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+        if bad.size:
+            return f" (first at timestep {int(ep.t_started + bad[0])} of episode {ep.id_})"
+    return ""
 
 
 class DEPOAdvantages(ConnectorV2):
@@ -88,11 +146,15 @@ class DEPOAdvantages(ConnectorV2):
         columns = batch[DEFAULT_MODULE_ID]
         device = next(module.parameters()).device
         with torch.no_grad():
-            columns.update(self.compute(module, columns, device))
+            columns.update(self.compute(module, columns, device, episodes=episodes))
         return batch
 
-    def compute(self, module, columns: Dict[str, Any], device) -> Dict[str, torch.Tensor]:
-        """The new columns for one module's batch (tensors on ``device``)."""
+    def compute(self, module, columns: Dict[str, Any], device, episodes=None) -> Dict[str, torch.Tensor]:
+        """The new columns for one module's batch (tensors on ``device``).
+
+        Raises a ValueError before any advantage is computed when a reward or an
+        observation is inf or NaN (see `check_finite_inputs`).
+        """
 
         def col(name, dtype=torch.float32):
             return torch.as_tensor(columns[name], device=device).to(dtype)
@@ -102,6 +164,7 @@ class DEPOAdvantages(ConnectorV2):
         terminateds = col(Columns.TERMINATEDS)
         truncateds = col(Columns.TRUNCATEDS)
         member = col(MEMBER_INDEX_COLUMN, torch.long)
+        check_finite_inputs(obs, rewards, member, episodes)
         if Columns.LOSS_MASK in columns:
             mask = col(Columns.LOSS_MASK, torch.bool)
         else:
