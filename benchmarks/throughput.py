@@ -1,19 +1,34 @@
-"""Throughput benchmark: RLlib PPO and DEPO side by side in one run.
+"""Cost benchmark: RLlib PPO and DEPO side by side in one run.
 
 Iterations of the two alternate, so both see the same machine state. Both
 algorithms use the same env, env runners, env copies per runner, train
 batch, minibatch, epochs and 256x256 ReLU networks (the paper's settings by
-default). Per iteration it prints sampling seconds, learner seconds and the
-whole iteration, then the medians and DEPO/PPO ratios. Absolute times depend on
-the machine; compare ratios measured in the same run.
+default). Per iteration it prints sampling seconds, learner seconds, the whole
+iteration and the learner's peak memory, then the medians and DEPO/PPO ratios.
+Absolute times depend on the machine; compare ratios measured in the same run.
 
-    python benchmarks/throughput.py                      # paper settings, Hopper-v5
+``--sweep`` repeats the comparison for K = 1, 3, 5, 10 (1 env runner, K env
+copies) and for 0, 1, 2 env runners (K = 5), and prints how DEPO's costs grow.
+
+Peak learner memory is measured apart from the timings, in a fresh process per
+algorithm (so neither reuses memory the other's allocator cached): the learner
+runs in that process (``num_learners=0``) and a thread samples its resident set
+size every 5 ms during the first ``learner_group.update``; the peak above the
+RSS before the update (activations, gradients, temporaries) is reported next to
+the exact bytes of the learner's parameters and optimizer state.
+
+    python benchmarks/throughput.py                      # paper settings, Hopper-v5, K=5
+    python benchmarks/throughput.py --sweep              # K and env-runner scaling
     python benchmarks/throughput.py --iterations 2 --train-batch-size 2000
 """
 
 import argparse
+import json
+import os
+import subprocess
 import statistics
 import sys
+import threading
 import time
 
 import ray
@@ -60,6 +75,55 @@ class _Stopwatch:
     def take(self):
         seconds, self.seconds = self.seconds, 0.0
         return seconds
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class _PeakMemory:
+    """Wraps a callable; records the peak RSS above the RSS at the call's start."""
+
+    def __init__(self, fn, interval_s=0.005):
+        self.fn = fn
+        self.interval_s = interval_s
+        self.peak = 0
+
+    def __call__(self, *args, **kwargs):
+        base = _rss_bytes()
+        peak = [base]
+        done = threading.Event()
+
+        def sample():
+            while not done.wait(self.interval_s):
+                peak[0] = max(peak[0], _rss_bytes())
+
+        thread = threading.Thread(target=sample, daemon=True)
+        thread.start()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            done.set()
+            thread.join()
+            peak[0] = max(peak[0], _rss_bytes())
+            self.peak = max(self.peak, peak[0] - base)
+
+    def take(self):
+        peak, self.peak = self.peak, 0
+        return peak
+
+
+def _state_bytes(learner) -> int:
+    """Bytes of the learner's parameters and optimizer state (exact)."""
+    import torch
+
+    params = [p for m in learner.module.values() for p in m.parameters()]
+    total = sum(p.numel() * p.element_size() for p in params)
+    for opt in learner._named_optimizers.values():
+        for state in opt.state.values():
+            total += sum(v.numel() * v.element_size() for v in state.values() if torch.is_tensor(v))
+    return total
 
 
 class _Timed:
@@ -117,6 +181,72 @@ def measure_interleaved(configs, iterations):
     return {t.name: t.medians() for t in timed}
 
 
+ROWS = [
+    ("sample/s", lambda m: m["steps"] / m["sample_s"], "{:10.0f}", "env steps per second"),
+    ("learn s", lambda m: m["learn_s"], "{:10.2f}", "learner seconds per iteration"),
+    ("iter s", lambda m: m["total_s"], "{:10.2f}", "seconds per iteration"),
+    ("peak MB", lambda m: m["peak_mb"], "{:10.0f}", "learner peak RSS above its start, first update"),
+    ("state MB", lambda m: m["state_mb"], "{:10.1f}", "learner parameters + Adam state"),
+]
+
+
+def print_comparison(title, medians):
+    ppo, depo = medians["PPO"], medians["DEPO"]
+    print()
+    print(title)
+    print(f"{'':9s}{'PPO':>10s}{'DEPO':>10s}{'DEPO/PPO':>10s}")
+    for label, get, fmt, meaning in ROWS:
+        a, b = get(ppo), get(depo)
+        ratio = b / a if a else float("nan")
+        print(f"{label:9s}{fmt.format(a)}{fmt.format(b)}{ratio:9.2f}x  ({meaning})", flush=True)
+
+
+def memory_probe(args):
+    """In this (fresh) process: one iteration of ``args.memory_probe``; print its learner memory."""
+    config = make_configs(args)[args.memory_probe]
+    algo = config.build_algo()
+    try:
+        probe = _PeakMemory(algo.learner_group.update)
+        algo.learner_group.update = probe
+        algo.train()
+        peak = probe.take()
+        state = _state_bytes(algo.learner_group._learner)
+    finally:
+        algo.stop()
+    print("MEMORY " + json.dumps({"peak_mb": peak / 2**20, "state_mb": state / 2**20}), flush=True)
+
+
+def measure_memory(a):
+    """Learner memory of PPO and DEPO, each in a fresh process with the same settings."""
+    out = {}
+    for name in ("PPO", "DEPO"):
+        cmd = [sys.executable, os.path.abspath(__file__), "--memory-probe", name, "--env", a.env]
+        for opt in ("num_policies", "num_env_runners", "num_envs", "train_batch_size", "minibatch_size", "num_epochs", "num_cpus", "seed"):
+            cmd += ["--" + opt.replace("_", "-"), str(getattr(a, opt))]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        line = [l for l in proc.stdout.splitlines() if l.startswith("MEMORY ")]
+        if proc.returncode or not line:
+            raise RuntimeError(f"memory probe for {name} failed:\n{proc.stderr[-3000:]}")
+        out[name] = json.loads(line[-1][len("MEMORY "):])
+    return out
+
+
+def run_one(args, num_policies, num_env_runners):
+    a = argparse.Namespace(**vars(args))
+    a.num_policies, a.num_env_runners = num_policies, num_env_runners
+    a.num_envs = args.num_envs if not args.sweep else num_policies
+    medians = measure_interleaved(make_configs(a), args.iterations)
+    for name, mem in measure_memory(a).items():
+        medians[name].update(mem)
+    print_comparison(
+        f"{args.env}, batch {args.train_batch_size}, minibatch {args.minibatch_size}, {args.num_epochs} epochs, "
+        f"K={num_policies}, {num_env_runners} env runner(s) x {a.num_envs} envs; medians over iterations "
+        f"2..{args.iterations}",
+        medians,
+    )
+    return medians
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="Hopper-v5")
@@ -129,27 +259,40 @@ def main(argv=None):
     p.add_argument("--num-epochs", type=int, default=20)
     p.add_argument("--num-cpus", type=int, default=2, help="CPUs given to ray.init (default 2)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sweep", action="store_true", help="K = 1, 3, 5, 10 (1 env runner, K envs) and 0, 1, 2 env runners (K = 5)")
+    p.add_argument("--memory-probe", choices=["PPO", "DEPO"], help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.iterations < 1:
         p.error(f"--iterations {args.iterations} must be >= 1")
 
-    ray.init(num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
     try:
-        medians = measure_interleaved(make_configs(args), args.iterations)
+        if args.memory_probe:
+            memory_probe(args)
+            return
+        if not args.sweep:
+            run_one(args, args.num_policies, args.num_env_runners)
+            return
+        by_k = {k: run_one(args, k, 1) for k in (1, 3, 5, 10)}
+        by_runners = {n: run_one(args, 5, n) for n in (0, 1, 2)}
     finally:
         ray.shutdown()
-    ppo, depo = medians["PPO"], medians["DEPO"]
-    print()
-    print(
-        f"{args.env}, batch {args.train_batch_size}, minibatch {args.minibatch_size}, "
-        f"{args.num_epochs} epochs, K={args.num_policies}, {args.num_env_runners} env runner(s) x "
-        f"{args.num_envs} envs; medians over iterations 2..{args.iterations}"
-    )
-    print(f"{'':8s}{'PPO':>10s}{'DEPO':>10s}{'DEPO/PPO':>10s}")
-    speed = lambda m: m["steps"] / m["sample_s"]  # noqa: E731
-    print(f"{'sample/s':8s}{speed(ppo):10.0f}{speed(depo):10.0f}{speed(depo) / speed(ppo):9.2f}x  (env steps per second)")
-    for key, label in [("learn_s", "learn s"), ("total_s", "iter s")]:
-        print(f"{label:8s}{ppo[key]:10.2f}{depo[key]:10.2f}{depo[key] / ppo[key]:9.2f}x")
+    print("\nDEPO's cost against K (1 env runner x K envs), DEPO/PPO ratios measured side by side:")
+    print(f"{'K':>3s}{'learn s':>9s}{'/K':>7s}{'learn x':>9s}{'iter x':>8s}{'sample x':>10s}{'peak MB':>9s}{'state MB':>9s}")
+    for k, m in by_k.items():
+        d, q = m["DEPO"], m["PPO"]
+        print(
+            f"{k:3d}{d['learn_s']:9.2f}{d['learn_s'] / k:7.2f}{d['learn_s'] / q['learn_s']:8.2f}x{d['total_s'] / q['total_s']:7.2f}x"
+            f"{(d['steps'] / d['sample_s']) / (q['steps'] / q['sample_s']):9.2f}x{d['peak_mb']:9.0f}{d['state_mb']:9.1f}"
+        )
+    t = {k: m["DEPO"]["learn_s"] for k, m in by_k.items()}
+    print(f"learner time K=10 / K=5: {t[10] / t[5]:.2f} (linear: 2.00); K=5 / K=1: {t[5] / t[1]:.2f} (linear: 5.00)")
+    print("\nDEPO against env runners (K = 5):")
+    print(f"{'runners':>8s}{'sample/s':>10s}{'sample x':>10s}{'iter s':>8s}{'iter x':>8s}")
+    for n, m in by_runners.items():
+        d, q = m["DEPO"], m["PPO"]
+        sd, sq = d["steps"] / d["sample_s"], q["steps"] / q["sample_s"]
+        print(f"{n:8d}{sd:10.0f}{sd / sq:9.2f}x{d['total_s']:8.2f}{d['total_s'] / q['total_s']:7.2f}x")
 
 
 if __name__ == "__main__":
