@@ -1,11 +1,66 @@
 """Shared helpers: an independent numpy forward pass of one ensemble member, configs, Ray."""
 
 import os
+import signal
+import subprocess
+import time
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def child_env(**extra):
+    """Environment of a child Python process: this repo importable, logs quiet, no cluster address."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (REPO, env.get("PYTHONPATH")) if p)
+    env.setdefault("RAY_DEDUP_LOGS", "0")
+    env.pop("RAY_ADDRESS", None)
+    env.update(extra)
+    return env
+
+
+def checkpoint_dirs(exp_dir):
+    """Every checkpoint_* folder below a Tune experiment folder."""
+    found = []
+    for root, dirs, _ in os.walk(exp_dir):
+        found += [os.path.join(root, d) for d in dirs if d.startswith("checkpoint_")]
+    return found
+
+
+def kill_after_checkpoints(cmd, exp_dir, n, timeout=300, **env):
+    """Runs ``cmd`` (own process group) until ``exp_dir`` holds ``n`` checkpoints, then
+    SIGKILLs the group (driver and its Ray) as a crash would; returns its output.
+
+    Tune's experiment state is saved on every step (TUNE_GLOBAL_CHECKPOINT_S=0) so
+    it knows the checkpoints at the moment of the kill.
+    """
+    proc = subprocess.Popen(
+        cmd,
+        env=child_env(TUNE_GLOBAL_CHECKPOINT_S="0", **env),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.time() + timeout
+        while len(checkpoint_dirs(exp_dir)) < n and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.2)
+        still_running = proc.poll() is None
+        found = len(checkpoint_dirs(exp_dir))
+        time.sleep(0.5)  # let Tune record the checkpoint in its experiment state
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+    assert still_running, "the run ended before it could be interrupted:\n" + out[-5000:]
+    assert found >= n, f"no {n} checkpoints within {timeout} s:\n" + out[-5000:]
+    return out
 
 
 def numpy_member_forward(ensemble_mlp, k, x, activation="relu"):

@@ -11,7 +11,7 @@ import subprocess
 import sys
 
 import pytest
-import yaml
+from conftest import checkpoint_dirs, child_env, kill_after_checkpoints
 
 from rllib_depo.cli import EXIT_USAGE, main
 
@@ -32,10 +32,8 @@ TABLE6 = {
 
 def run_cli(*args, timeout=600):
     """The CLI as a user runs it: a new process, its exit code, stdout and stderr."""
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    env.pop("RAY_ADDRESS", None)
     p = subprocess.run(
-        [sys.executable, "-m", "rllib_depo", *args], capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT
+        [sys.executable, "-m", "rllib_depo", *args], capture_output=True, text=True, timeout=timeout, env=child_env(), cwd=ROOT
     )
     return p.returncode, p.stdout, p.stderr
 
@@ -161,6 +159,25 @@ def test_plot_writes_a_png_from_the_cli_run(small_run, tmp_path):
     with open(png, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     assert png.stat().st_size > 10_000
+
+
+def test_resume_continues_a_killed_training_run_from_its_checkpoint(tmp_path):
+    args = ["train", "file", SMALL, "--storage-path", str(tmp_path), "--checkpoint-freq", "1", "--num-cpus", "1",
+            "--stop", '{"training_iteration": 4}', "--config", '{"min_time_s_per_iteration": 2, "evaluation_interval": null}']
+    exp_dir = tmp_path / "inverted-pendulum-depo"
+    kill_after_checkpoints([sys.executable, "-m", "rllib_depo", *args], exp_dir, 2)
+    killed_at = len(checkpoint_dirs(exp_dir))
+    assert killed_at < 4
+    code, out, err = run_cli(*args, "--resume")
+    assert code == 0, err[-3000:]
+    assert "Resuming inverted-pendulum-depo" in out
+    (trial,) = glob.glob(str(exp_dir / "DEPO_*"))
+    with open(os.path.join(trial, "result.json")) as f:
+        rows = [json.loads(l) for l in f if l.strip()]
+    # After the restore the trial went on from its checkpoint (iteration >= 2) up to 4.
+    restarts = [r["training_iteration"] for r in rows if r["iterations_since_restore"] == 1]
+    assert restarts[0] == 1 and len(restarts) == 2 and restarts[1] >= 2, restarts
+    assert rows[-1]["training_iteration"] == 4
 
 
 # ---- bad input: one message, exit status 2, before Ray starts -----------------

@@ -20,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import small_depo_config
+from conftest import REPO, checkpoint_dirs, child_env, kill_after_checkpoints, small_depo_config
 
 import rllib_depo
 from ray.rllib.core import DEFAULT_MODULE_ID
@@ -34,16 +34,6 @@ from rllib_depo.depo import NUM_ENV_STEPS_SAMPLED_MEMBER, SKIPPED_UPDATES, membe
 from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
 
 K = 3
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(rllib_depo.__file__)))
-
-
-def child_env(**extra):
-    """Environment of a child Python process: this repo importable, logs quiet."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (REPO, env.get("PYTHONPATH")) if p)
-    env.setdefault("RAY_DEDUP_LOGS", "0")
-    env.update(extra)
-    return env
 
 
 def run_child(code, timeout, **env):
@@ -395,41 +385,14 @@ print("TUNE_FINISHED")
 """
 
 
-def _checkpoints(exp_dir):
-    found = []
-    for root, dirs, _ in os.walk(exp_dir):
-        found += [os.path.join(root, d) for d in dirs if d.startswith("checkpoint_")]
-    return found
-
-
 @pytest.mark.timeout(600)
 def test_tune_restores_an_interrupted_trial_from_its_checkpoint(ray_session, tmp_path):
     from ray import tune
 
     exp_dir = tmp_path / "interrupted"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", TUNE_RUN, str(tmp_path)],
-        # Save Tune's experiment state on every step, so it knows the checkpoints.
-        env=child_env(TUNE_GLOBAL_CHECKPOINT_S="0"),
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-    )
-    try:
-        deadline = time.time() + 300
-        while len(_checkpoints(exp_dir)) < 2 and proc.poll() is None and time.time() < deadline:
-            time.sleep(0.2)
-        assert proc.poll() is None, "the Tune run ended before it could be interrupted:\n" + proc.stdout.read()[-5000:]
-        assert len(_checkpoints(exp_dir)) >= 2, "no checkpoint within 300 s"
-        time.sleep(0.5)  # let Tune record the checkpoint in its experiment state
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)  # the interruption: driver and its Ray
-        out, _ = proc.communicate()
+    out = kill_after_checkpoints([sys.executable, "-c", TUNE_RUN, str(tmp_path)], exp_dir, 2)
     assert "TUNE_FINISHED" not in out
-    interrupted_at = len(_checkpoints(exp_dir))
+    interrupted_at = len(checkpoint_dirs(exp_dir))
     assert interrupted_at < 4
 
     tuner = tune.Tuner.restore(str(exp_dir), trainable="DEPO", resume_unfinished=True, resume_errored=True)
