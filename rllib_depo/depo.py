@@ -161,6 +161,12 @@ class DEPOConfig(PPOConfig):
         self._num_envs_set_by_user = False
         # Per-member episode returns.
         self.callbacks_on_episode_end = [log_member_episode_return]
+        # Env runners whose checkpointed state resumes sampling exactly (RNGs, env
+        # state, in-progress episodes; rllib_depo/env_runner.py).
+        # `.env_runners(env_runner_cls=...)` replaces it.
+        from rllib_depo.env_runner import DEPOEnvRunner
+
+        self.env_runner_cls = DEPOEnvRunner
 
     @override(PPOConfig)
     def get_default_rl_module_spec(self) -> RLModuleSpec:
@@ -490,6 +496,33 @@ class DEPO(PPO):
         super().setup(config)
 
     @override(Algorithm)
+    def get_state(self, components=None, *, not_components=None, **kwargs) -> Dict:
+        """RLlib's state plus the resume states of the remote env runners.
+
+        RLlib checkpoints the local env runner only. DEPO's env runners
+        (`rllib_depo.env_runner.DEPOEnvRunner`) also save their process's random
+        generators, envs and in-progress episodes; the remote runners' copies go
+        under ``"depo_remote_env_runners"`` (worker index -> state), so that a
+        restored run samples what an uninterrupted one would have.
+        """
+        from rllib_depo.env_runner import REMOTE_RESUME_STATE_KEY, RESUME_STATE_KEY
+
+        state = super().get_state(components, not_components=not_components, **kwargs)
+        group = self.env_runner_group
+        if (
+            self._check_component(REMOTE_RESUME_STATE_KEY, components, not_components)
+            and group is not None
+            and group.num_remote_env_runners() > 0
+        ):
+            # (worker index = actor id in the group.)
+            results = group.foreach_env_runner(
+                lambda r: (r.worker_index, r.get_state(components=RESUME_STATE_KEY).get(RESUME_STATE_KEY)),
+                local_env_runner=False,
+            )
+            state[REMOTE_RESUME_STATE_KEY] = {i: s for i, s in results if s is not None}
+        return state
+
+    @override(Algorithm)
     def set_state(self, state: Dict) -> None:
         """RLlib's restore, then every env runner gets the restored weights.
 
@@ -497,8 +530,37 @@ class DEPO(PPO):
         restore that sync can be overtaken by the checkpoint's (older) env-runner
         state, and the first iteration would then sample with initial weights.
         A state without a weights sequence number forces the update.
+        Remote env runners get their resume states (see `get_state`).
         """
+        from ray.tune.result import TRAINING_ITERATION
+
+        from rllib_depo.env_runner import REMOTE_RESUME_STATE_KEY, RESUME_STATE_KEY
+
         super().set_state(state)
+        group = self.env_runner_group
+        # A whole algorithm state (checkpoint) or one with remote runner states.
+        if (
+            group is not None
+            and group.num_remote_env_runners() > 0
+            and (REMOTE_RESUME_STATE_KEY in state or TRAINING_ITERATION in state)
+        ):
+            remote = state.get(REMOTE_RESUME_STATE_KEY) or {}
+            ids = set(group.healthy_worker_ids())
+            for i in sorted(ids & set(remote)):
+                group.foreach_env_runner(
+                    lambda r, _s=remote[i]: r.set_state({RESUME_STATE_KEY: _s}),
+                    remote_worker_ids=[i],
+                    local_env_runner=False,
+                )
+            missing = sorted(ids - set(remote))
+            if missing:
+                logger.warning(
+                    "DEPO restore: the checkpoint holds no env state for remote env runner(s) %s "
+                    "(it has %d; saved with fewer remote runners or without DEPOEnvRunner); they "
+                    "start new episodes, so training will not repeat an uninterrupted run exactly.",
+                    missing,
+                    len(remote),
+                )
         if COMPONENT_LEARNER_GROUP in state:
             weights = self.learner_group.get_weights()
 

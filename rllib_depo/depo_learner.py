@@ -1,5 +1,6 @@
 """Framework-agnostic part of DEPO's learner: connector pipeline, KL state, metric bookkeeping."""
 
+import pickle
 from typing import Any, Dict, List
 
 import numpy as np
@@ -13,6 +14,7 @@ from ray.rllib.utils.numpy import convert_to_numpy
 from ray.rllib.utils.typing import ModuleID, StateDict
 
 from rllib_depo.depo_advantages import DEPOAdvantages
+from rllib_depo.env_runner import RNG_STATE_KEY, get_rng_state, set_rng_state
 
 # Names of DEPO's learner state entries (checkpoints).
 KL_COEFFS_STATE_KEY = "depo_kl_coeffs"
@@ -71,6 +73,10 @@ class DEPOLearner(PPOLearner):
     @override(Learner)
     def get_state(self, components=None, *, not_components=None, **kwargs) -> StateDict:
         state = super().get_state(components, not_components=not_components, **kwargs)
+        if self._check_component(RNG_STATE_KEY, components, not_components):
+            # This process's random generators (minibatch shuffling, bootstrap masks):
+            # exact resume with remote learners; see `rllib_depo.env_runner`.
+            state[RNG_STATE_KEY] = pickle.dumps(get_rng_state())
         state[KL_COEFFS_STATE_KEY] = {
             mid: convert_to_numpy(self.depo_kl_coeffs[mid]) for mid in self.module.keys()
         }
@@ -86,6 +92,8 @@ class DEPOLearner(PPOLearner):
     @override(Learner)
     def set_state(self, state: StateDict) -> None:
         super().set_state(state)
+        if RNG_STATE_KEY in state:
+            set_rng_state(pickle.loads(state[RNG_STATE_KEY]))
         for mid, coeffs in state.get(KL_COEFFS_STATE_KEY, {}).items():
             self._set_kl_coeffs(mid, coeffs)
         for mid, fusion in state.get(FUSION_STATE_KEY, {}).items():
