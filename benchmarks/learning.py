@@ -70,6 +70,8 @@ def build_experiments(args):
 
 def _final(trial_dir):
     """(env steps of the last result, (env steps, evaluation) of the last evaluated result)."""
+    from rllib_depo.plotting import evaluated
+
     last_eval, steps = None, 0
     path = os.path.join(trial_dir, "result.json")
     if not os.path.exists(path):
@@ -81,7 +83,7 @@ def _final(trial_dir):
             except json.JSONDecodeError:
                 continue
             steps = r.get("num_env_steps_sampled_lifetime", steps)
-            if r.get("evaluation"):
+            if evaluated(r):
                 last_eval = (steps, r["evaluation"])
     return steps, last_eval
 
@@ -190,9 +192,15 @@ def main(argv=None):
         try:
             for exp in experiments:
                 start = time.time()
-                run_experiment(exp, storage_path=args.storage, checkpoint_freq=args.checkpoint_freq, num_samples=args.num_seeds, resume=True)
+                grid = run_experiment(exp, storage_path=args.storage, checkpoint_freq=args.checkpoint_freq, num_samples=args.num_seeds, resume=True)
                 print(f"{exp.name}: {time.time() - start:.0f} s", flush=True)
                 report(args)  # keep the table current while the sweep runs
+                unfinished = [r for r in grid if (r.metrics or {}).get("num_env_steps_sampled_lifetime", 0) < args.steps]
+                if unfinished:
+                    # Ctrl-C (Tune stops its trials and returns) or failed trials: stop the
+                    # sweep here; the same command continues it.
+                    print(f"{exp.name}: {len(unfinished)} trial(s) unfinished; stopping the sweep. Run the same command to continue.", flush=True)
+                    return 1
         finally:
             ray.shutdown()
     print(report(args))

@@ -332,12 +332,13 @@ def progress_callback():
     from ray.tune import Callback
 
     from rllib_depo.depo import DIVERSITY_REWARD_MEAN, ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
+    from rllib_depo.plotting import evaluated
 
     class _Progress(Callback):
         def on_trial_result(self, iteration, trials, trial, result, **info):
             runners = result.get("env_runners", {}) or {}
             members = [v for k, v in runners.items() if re.fullmatch(r"member_\d+/" + EPISODE_RETURN_MEAN, k)]
-            ev = result.get("evaluation", {}) or {}
+            ev = (result.get("evaluation", {}) or {}) if evaluated(result) else {}
             ensemble = (ev.get(ENSEMBLE_EVAL) or ev.get("env_runners") or {}).get(EPISODE_RETURN_MEAN)
             learner = (result.get("learners", {}) or {}).get("default_policy", {}) or {}
             parts = [

@@ -205,10 +205,13 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
     members = sorted(
         {int(m.group(1)) for r in rows for k in r.get(ENV_RUNNERS) or {} if (m := _MEMBER.match(k))}
     )
+    # Evaluation values only from the iterations that evaluated (RLlib repeats the
+    # last evaluation's values in the next iteration's result).
+    ev_rows = [r if evaluated(r) else {} for r in rows]
     series = {
         TRAIN_RETURN: [_get(r, ENV_RUNNERS, EPISODE_RETURN_MEAN) for r in rows],
-        EVAL_ENSEMBLE: [_get(r, EVALUATION, ENSEMBLE_EVAL, EPISODE_RETURN_MEAN) for r in rows],
-        EVAL_RETURN: [_get(r, EVALUATION, ENV_RUNNERS, EPISODE_RETURN_MEAN) for r in rows],
+        EVAL_ENSEMBLE: [_get(r, EVALUATION, ENSEMBLE_EVAL, EPISODE_RETURN_MEAN) for r in ev_rows],
+        EVAL_RETURN: [_get(r, EVALUATION, ENV_RUNNERS, EPISODE_RETURN_MEAN) for r in ev_rows],
         DIVERSITY: [_get(r, LEARNERS, MODULE_ID, DIVERSITY_REWARD_MEAN) for r in rows],
         SIMILARITY: [_get(r, LEARNERS, MODULE_ID, OBJECTIVE_SIMILARITY) for r in rows],
     }
@@ -219,13 +222,24 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
         for k, col in zip(members, per_member.T):
             series[member_key(k, "train_return")] = col
             series[member_key(k, "eval_return")] = [
-                _get(r, EVALUATION, f"member_{k}", EPISODE_RETURN_MEAN) for r in rows
+                _get(r, EVALUATION, f"member_{k}", EPISODE_RETURN_MEAN) for r in ev_rows
             ]
         # Mean and best (max) over the members that report on an iteration.
         series[TRAIN_MEMBER_MEAN] = _row_reduce(per_member, np.mean)
         series[TRAIN_MEMBER_BEST] = _row_reduce(per_member, np.max)
     series = {k: np.asarray(v, dtype=float) for k, v in series.items()}
     return Trial(trial_dir, params.get("seed"), steps, series, params), algo
+
+
+def evaluated(result: dict) -> bool:
+    """Whether evaluation ran in this (Tune) result's iteration: every
+    ``evaluation_interval``-th iteration. RLlib repeats the previous evaluation's
+    values under ``result["evaluation"]`` in the next iteration, so the presence of
+    the key does not tell."""
+    interval = (result.get("config") or {}).get("evaluation_interval")
+    if not interval or EVALUATION not in result:
+        return False
+    return int(result.get("training_iteration", 0)) % int(interval) == 0
 
 
 _MEMBER = re.compile(r"^member_(\d+)/" + re.escape(EPISODE_RETURN_MEAN) + "$")

@@ -99,6 +99,8 @@ def _row(steps, ens=None, members=(), div=None):
             r["env_runners"][f"member_{k}/episode_return_mean"] = v
     if ens is not None:
         r["evaluation"] = {"ensemble": {"episode_return_mean": ens}}
+        r["config"] = {"evaluation_interval": 1}
+        r["training_iteration"] = steps // 100
     if div is not None:
         r["learners"] = {"default_policy": {"diversity_reward_mean": div}}
     return r
@@ -173,3 +175,14 @@ def test_bad_inputs_name_the_path(tmp_path):
     with pytest.raises(UserInputError, match="curves.jpg"):
         plot_results([str(trial)], str(tmp_path / "curves.jpg"))
     assert not (tmp_path / "curves.jpg").exists()
+
+
+def test_only_evaluation_iterations_count_as_evaluated():
+    from rllib_depo.plotting import evaluated
+
+    ev = {"env_runners": {"episode_return_mean": 617.9}}
+    # RLlib repeats iteration 40's evaluation in iteration 41's result.
+    assert evaluated({"training_iteration": 40, "config": {"evaluation_interval": 10}, "evaluation": ev})
+    assert not evaluated({"training_iteration": 41, "config": {"evaluation_interval": 10}, "evaluation": ev})
+    assert not evaluated({"training_iteration": 40, "config": {"evaluation_interval": None}, "evaluation": ev})
+    assert not evaluated({"training_iteration": 40, "config": {"evaluation_interval": 10}})
