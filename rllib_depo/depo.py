@@ -19,7 +19,7 @@ One training iteration:
 """
 
 import logging
-from typing import Any, Dict, List, Optional, Type, Union
+from typing import Any, Dict, Optional
 
 import gymnasium as gym
 import numpy as np

@@ -17,12 +17,10 @@ the default instead. Here an unknown config or stop key is an error naming the
 key, the file and the nearest valid key, raised before Ray starts.
 """
 
-import copy
 import difflib
 import json
 import os
 import re
-import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 

@@ -23,6 +23,20 @@ def child_env(**extra):
     return env
 
 
+def spawn(cmd, **env):
+    """Starts ``cmd`` in its own process group (so a test can kill it and its Ray),
+    output (stdout + stderr) captured as text."""
+    return subprocess.Popen(
+        cmd,
+        env=child_env(**env),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+
+
 def checkpoint_dirs(exp_dir):
     """Every checkpoint_* folder below a Tune experiment folder."""
     found = []
@@ -38,15 +52,7 @@ def kill_after_checkpoints(cmd, exp_dir, n, timeout=300, **env):
     Tune's experiment state is saved on every step (TUNE_GLOBAL_CHECKPOINT_S=0) so
     it knows the checkpoints at the moment of the kill.
     """
-    proc = subprocess.Popen(
-        cmd,
-        env=child_env(TUNE_GLOBAL_CHECKPOINT_S="0", **env),
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-    )
+    proc = spawn(cmd, TUNE_GLOBAL_CHECKPOINT_S="0", **env)
     try:
         deadline = time.time() + timeout
         while len(checkpoint_dirs(exp_dir)) < n and proc.poll() is None and time.time() < deadline:

@@ -5,7 +5,6 @@ import glob
 import json
 import math
 import os
-import pickle
 import re
 import subprocess
 import sys

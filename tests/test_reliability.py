@@ -20,9 +20,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, checkpoint_dirs, child_env, kill_after_checkpoints, small_depo_config
+from conftest import checkpoint_dirs, kill_after_checkpoints, small_depo_config, spawn
 
-import rllib_depo
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.env.env_runner_group import EnvRunnerGroup
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -38,15 +37,7 @@ K = 3
 
 def run_child(code, timeout, **env):
     """Runs ``code`` in a fresh interpreter (own process group); kills the group on timeout."""
-    proc = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(code)],
-        env=child_env(**env),
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-    )
+    proc = spawn([sys.executable, "-c", textwrap.dedent(code)], **env)
     try:
         out, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -328,15 +319,7 @@ finally:
 def test_depo_trains_on_a_two_node_cluster_via_ray_address():
     # Unix socket paths are limited to ~107 characters: keep the temp dir short.
     ray_tmp = tempfile.mkdtemp(prefix="rdc", dir="/tmp")
-    proc = subprocess.Popen(
-        [sys.executable, "-c", CLUSTER, DRIVER],
-        env=child_env(RAY_TMPDIR=ray_tmp),
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-    )
+    proc = spawn([sys.executable, "-c", CLUSTER, DRIVER], RAY_TMPDIR=ray_tmp)
     try:
         out, _ = proc.communicate(timeout=500)
     finally:

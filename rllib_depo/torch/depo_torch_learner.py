@@ -211,7 +211,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             self._depo_num_minibatches[module_id] = 1
 
     def _average_across_learners(self, flat: torch.Tensor) -> torch.Tensor:
-        if self.config.num_learners > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
+        if self._is_distributed():
             torch.distributed.all_reduce(flat, op=torch.distributed.ReduceOp.SUM)
             flat = flat / torch.distributed.get_world_size()
         return flat
@@ -236,16 +236,20 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             # Flatten per member: (K, P_actor), (K, P_actor), (K, P_others).
             flat_t = torch.cat([g.reshape(k, -1) for g in task_grads[: len(actor)]], dim=1)
             flat_o = torch.cat([g.reshape(k, -1) for g in task_grads[len(actor):]], dim=1)
-            pieces = [flat_t, flat_o]
-            if div_grads is not None:
-                pieces.append(torch.cat([g.reshape(k, -1) for g in div_grads], dim=1))
-            sizes = [p.shape[1] for p in pieces]
-            # Fusion is non-linear: average g_t and g_d across learners first.
-            flat = self._average_across_learners(torch.cat(pieces, dim=1))
-            pieces = list(torch.split(flat, sizes, dim=1))
-            flat_t, flat_o = pieces[0], pieces[1]
-            if div_grads is not None:
-                flat_d = pieces[2]
+            flat_d = torch.cat([g.reshape(k, -1) for g in div_grads], dim=1) if div_grads is not None else None
+            if self._is_distributed():
+                # Fusion is non-linear: average g_t and g_d across learners first.
+                pieces = [p for p in (flat_t, flat_o, flat_d) if p is not None]
+                sizes = [p.shape[1] for p in pieces]
+                pieces = list(torch.split(self._average_across_learners(torch.cat(pieces, dim=1)), sizes, dim=1))
+                flat_t, flat_o = pieces[0], pieces[1]
+                flat_d = pieces[2] if flat_d is not None else None
+            # One finiteness check from per-member norms (a norm is finite iff every
+            # entry is, barring overflow past 3e38, which is skipped as well).
+            norm_o = flat_o.norm(dim=1)
+            norms = [flat_t.norm(dim=1), norm_o] + ([flat_d.norm(dim=1)] if flat_d is not None else [])
+            self._check_finite(module_id, torch.stack(norms), flat_t, flat_o, flat_d)
+            if flat_d is not None:
                 if config.fusion == "bisector":
                     fused = objectives.fuse_gradients(flat_t, flat_d)  # Eq. 20, per member
                 else:
@@ -262,32 +266,35 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 similarity = torch.zeros(k, device=flat_t.device)
             self._depo_similarity[module_id] = self._depo_similarity.get(module_id, 0.0) + similarity.detach()
 
-            member_grads = torch.cat([fused, flat_o], dim=1)
-            self._check_finite(module_id, flat_t, flat_o, flat_d if div_grads is not None else None)
+            scale = None
             if config.grad_clip is not None:
-                # Clip each member's whole gradient to global norm grad_clip on its own.
-                norms = member_grads.norm(dim=1, keepdim=True)
-                member_grads = member_grads * torch.clamp(config.grad_clip / (norms + 1e-6), max=1.0)
-            params = actor + others
-            offset = 0
-            for p in params:
-                n = p[0].numel()
-                # Contiguous: a strided view here is read as flat memory by fused Adam.
-                grads[self.get_param_ref(p)] = member_grads[:, offset: offset + n].reshape(p.shape).contiguous()
-                offset += n
+                # Clip each member's whole gradient (fused actor, critic, DVN) to
+                # global norm grad_clip on its own.
+                member_norms = torch.sqrt(fused.pow(2).sum(dim=1) + norm_o.pow(2)).unsqueeze(1)
+                scale = torch.clamp(config.grad_clip / (member_norms + 1e-6), max=1.0)
+            for flat, group in ((fused, actor), (flat_o, others)):
+                offset = 0
+                for p in group:
+                    n = p[0].numel()
+                    g = flat[:, offset: offset + n]
+                    # A new contiguous tensor: a strided view is read as flat memory by fused Adam.
+                    g = g * scale if scale is not None else g.clone()
+                    grads[self.get_param_ref(p)] = g.reshape(p.shape).contiguous()
+                    offset += n
         return grads
 
-    def _check_finite(self, module_id, flat_t, flat_o, flat_d) -> None:
+    def _is_distributed(self) -> bool:
+        return self.config.num_learners > 1 and torch.distributed.is_available() and torch.distributed.is_initialized()
+
+    def _check_finite(self, module_id, norms, flat_t, flat_o, flat_d) -> None:
         """Flags a minibatch whose gradients are not finite; its update is skipped.
 
-        One check over all members' flat gradients (instead of RLlib's one per
-        tensor); a warning names the members and the gradient concerned.
+        One check over the members' gradient norms ``(3, K)`` (instead of RLlib's
+        one per tensor); a warning names the members and the gradient concerned.
         """
-        bad = ~torch.isfinite(flat_t).all(dim=1) | ~torch.isfinite(flat_o).all(dim=1)
-        if flat_d is not None:
-            bad = bad | ~torch.isfinite(flat_d).all(dim=1)
-        if not bool(bad.any()):
+        if bool(torch.isfinite(norms).all()):
             return
+        bad = ~torch.isfinite(norms).all(dim=0)
         self._depo_skip_update[module_id] = True
         parts = []
         for k in torch.nonzero(bad).flatten().tolist():
