@@ -235,8 +235,9 @@ def cmd_keys(args) -> int:
         raise UserInputError(f"{args.run} is not an RLlib algorithm; its config keys are its own.")
     defaults = cls.get_default_config().to_dict()
     for key in valid_config_keys(cls):
-        value = defaults.get(key, defaults.get("_" + key, ""))
-        print(f"{key}: {value!r}")
+        # Listed once, under the config dict's names (e.g. `lambda`; `lambda_` works too).
+        if key in defaults or "_" + key in defaults:
+            print(f"{key}: {defaults.get(key, defaults.get('_' + key))!r}")
     return EXIT_OK
 
 
