@@ -265,7 +265,10 @@ def main(argv=None):
     if args.iterations < 1:
         p.error(f"--iterations {args.iterations} must be >= 1")
 
-    ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
+    # PPO's and DEPO's env runners are alive at once (they take turns): give Ray
+    # enough logical CPUs for both sets, whatever the cores.
+    runners = 2 if args.sweep else args.num_env_runners
+    ray.init(address="local", num_cpus=max(args.num_cpus, 2 * runners), include_dashboard=False, log_to_driver=False)
     try:
         if args.memory_probe:
             memory_probe(args)
