@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
 import yaml
+from ray.tune import Callback
 
 from rllib_depo.errors import UserInputError
 
@@ -325,35 +326,35 @@ def preflight_env(algo_cls, config) -> None:
 # ---- running ------------------------------------------------------------------
 
 
-def progress_callback():
-    """A Tune callback printing one line per training iteration of every trial."""
-    from ray.tune import Callback
+class ProgressPrinter(Callback):
+    """A Tune callback printing one line per training iteration of every trial.
 
-    from rllib_depo.depo import DIVERSITY_REWARD_MEAN, ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
-    from rllib_depo.plotting import evaluated
+    A module-level class: Tune pickles the run's callbacks into the experiment
+    state, and a restored run (``--resume``) then uses this code, not a copy.
+    """
 
-    class _Progress(Callback):
-        def on_trial_result(self, iteration, trials, trial, result, **info):
-            runners = result.get("env_runners", {}) or {}
-            members = [v for k, v in runners.items() if re.fullmatch(r"member_\d+/" + EPISODE_RETURN_MEAN, k)]
-            ev = (result.get("evaluation", {}) or {}) if evaluated(result) else {}
-            ensemble = (ev.get(ENSEMBLE_EVAL) or ev.get("env_runners") or {}).get(EPISODE_RETURN_MEAN)
-            learner = (result.get("learners", {}) or {}).get("default_policy", {}) or {}
-            parts = [
-                f"{trial.trial_id} iter {result.get('training_iteration', 0):4d}",
-                f"{result.get('time_total_s', 0.0):7.1f} s",
-                f"env steps {result.get('num_env_steps_sampled_lifetime', 0):9.0f}",
-                f"return {_fmt(runners.get(EPISODE_RETURN_MEAN))}",
-            ]
-            if members:
-                parts.append(f"best member {_fmt(max(members))}")
-            if ensemble is not None:
-                parts.append(f"eval {'ensemble' if ENSEMBLE_EVAL in ev else 'return'} {_fmt(ensemble)}")
-            if DIVERSITY_REWARD_MEAN in learner:
-                parts.append(f"diversity {learner[DIVERSITY_REWARD_MEAN]:.4g}")
-            print("  ".join(parts), flush=True)
+    def on_trial_result(self, iteration, trials, trial, result, **info):
+        from rllib_depo.depo import DIVERSITY_REWARD_MEAN, ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
+        from rllib_depo.plotting import evaluated
 
-    return _Progress()
+        runners = result.get("env_runners", {}) or {}
+        members = [v for k, v in runners.items() if re.fullmatch(r"member_\d+/" + EPISODE_RETURN_MEAN, k)]
+        ev = (result.get("evaluation", {}) or {}) if evaluated(result) else {}
+        ensemble = (ev.get(ENSEMBLE_EVAL) or ev.get("env_runners") or {}).get(EPISODE_RETURN_MEAN)
+        learner = (result.get("learners", {}) or {}).get("default_policy", {}) or {}
+        parts = [
+            f"{trial.trial_id} iter {result.get('training_iteration', 0):4d}",
+            f"{result.get('time_total_s', 0.0):7.1f} s",
+            f"env steps {result.get('num_env_steps_sampled_lifetime', 0):9.0f}",
+            f"return {_fmt(runners.get(EPISODE_RETURN_MEAN))}",
+        ]
+        if members:
+            parts.append(f"best member {_fmt(max(members))}")
+        if ensemble is not None:
+            parts.append(f"eval {'ensemble' if ENSEMBLE_EVAL in ev else 'return'} {_fmt(ensemble)}")
+        if DIVERSITY_REWARD_MEAN in learner:
+            parts.append(f"diversity {learner[DIVERSITY_REWARD_MEAN]:.4g}")
+        print("  ".join(parts), flush=True)
 
 
 def _fmt(x) -> str:
@@ -390,7 +391,7 @@ def run_experiment(
             storage_path=storage_path,
             stop=exp.stop,
             verbose=verbose,
-            callbacks=[progress_callback()],
+            callbacks=[ProgressPrinter()],
             checkpoint_config=tune.CheckpointConfig(checkpoint_frequency=checkpoint_freq, checkpoint_at_end=True),
         ),
     )

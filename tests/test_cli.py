@@ -170,6 +170,7 @@ def test_resume_continues_a_killed_training_run_from_its_checkpoint(tmp_path):
     code, out, err = run_cli(*args, "--resume")
     assert code == 0, err[-3000:]
     assert "Resuming inverted-pendulum-depo" in out
+    assert re.search(r"iter\s+4\b", out), out  # progress lines after the restore too
     (trial,) = glob.glob(str(exp_dir / "DEPO_*"))
     with open(os.path.join(trial, "result.json")) as f:
         rows = [json.loads(l) for l in f if l.strip()]

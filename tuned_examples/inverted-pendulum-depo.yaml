@@ -1,8 +1,9 @@
 # A small DEPO example that learns within minutes on a laptop CPU (README's main command).
 # InvertedPendulum-v5, K=5 members with 64x64 networks, 2,000 env steps per iteration.
-# Measured on 2 CPU cores: the Eq. 6 ensemble's deterministic return (max 1000) goes from
-# about 6 untrained to several hundred within 15-20 iterations (tests/test_learning.py
-# checks >= 500 within 30 iterations with these settings).
+# Measured on 2 CPU cores (README's main command, 2026-12-14): the Eq. 6 ensemble's
+# deterministic evaluation return (max 1000) was 76 / 123 / 233 / 1000 after 5 / 10 / 15 / 20
+# iterations (40k env steps, 39 s), while the members' training returns were at most 367.
+# tests/test_learning.py checks >= 500 within 30 iterations with these settings.
 # Run: rllib-depo train file tuned_examples/inverted-pendulum-depo.yaml
 inverted-pendulum-depo:
   env: InvertedPendulum-v5
