@@ -18,7 +18,8 @@ most the iterations since the last checkpoint.
 
 Writes ``{storage}/learning.md`` (mean +- std over seeds of the final
 evaluation: ensemble / elite / median / members for DEPO and IPPO, the policy
-for PPO) and ``{storage}/learning.png`` (`rllib-depo plot` of every experiment).
+for PPO) and ``{storage}/learning_{env}.png`` (`rllib-depo plot` of the env's
+experiments).
 """
 
 import argparse
@@ -68,29 +69,49 @@ def build_experiments(args):
 # ---- report -------------------------------------------------------------------
 
 
-def _final(trial_dir):
-    """(env steps of the last result, (env steps, evaluation) of the last evaluated result)."""
-    from rllib_depo.plotting import evaluated
-
-    last_eval, steps = None, 0
+def _last_steps(trial_dir) -> int:
+    """Env steps of a trial's last result (0 if it has none)."""
+    steps = 0
     path = os.path.join(trial_dir, "result.json")
-    if not os.path.exists(path):
-        return 0, None
-    with open(path) as f:
-        for line in f:
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            steps = r.get("num_env_steps_sampled_lifetime", steps)
-            if evaluated(r):
-                last_eval = (steps, r["evaluation"])
-    return steps, last_eval
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    steps = json.loads(line).get("num_env_steps_sampled_lifetime", steps)
+                except json.JSONDecodeError:
+                    continue
+    return steps
 
 
-def _score(ev, name):
-    entry = ev.get(name) or {}
-    return entry.get("episode_return_mean")
+def final_evaluation(trial_dir, episodes):
+    """Scores of a finished trial's last checkpoint, with `rllib-depo evaluate`'s code:
+    one env copy (unbiased episode counting), deterministic, ``episodes`` episodes per
+    policy: every member and aggregation for DEPO / IPPO, the policy for PPO. Cached in
+    ``final_evaluation.json`` next to the trial's results."""
+    cache = os.path.join(trial_dir, "final_evaluation.json")
+    if os.path.exists(cache):
+        with open(cache) as f:
+            cached = json.load(f)
+        if cached.get("episodes") == episodes:
+            return cached["scores"]
+    from rllib_depo.checkpoint_eval import CheckpointPolicy
+    from rllib_depo.depo import AGGREGATIONS, EVAL_AGGREGATIONS
+
+    ckpt = sorted(glob.glob(os.path.join(trial_dir, "checkpoint_*")))[-1]
+    policy = CheckpointPolicy(ckpt, seed=10_000)  # evaluation episodes unseen in training
+    try:
+        if policy.is_depo:
+            runs = policy.select_members(episodes)
+            scores = {r.policy: r.mean for r in runs}
+            for agg, name in zip(AGGREGATIONS, EVAL_AGGREGATIONS):
+                scores[name] = policy.run(episodes, aggregation=agg).mean
+        else:
+            scores = {"policy": policy.run(episodes).mean}
+    finally:
+        policy.close()
+    with open(cache, "w") as f:
+        json.dump({"episodes": episodes, "checkpoint": os.path.basename(ckpt), "scores": scores}, f)
+    return scores
 
 
 def _mean_std(values):
@@ -114,29 +135,30 @@ def report(args) -> str:
             cols = {k: [] for k in ("ensemble", "elite", "median", "mean", "best", "ppo")}
             done = 0
             for trial in sorted(glob.glob(os.path.join(exp_dir, "*", "result.json"))):
-                steps, final = _final(os.path.dirname(trial))
-                if final is None or steps < args.steps:
-                    in_progress.append(f"{os.path.basename(os.path.dirname(trial))}: {steps} of {args.steps} env steps")
+                trial_dir = os.path.dirname(trial)
+                steps = _last_steps(trial_dir)
+                if steps < args.steps or not glob.glob(os.path.join(trial_dir, "checkpoint_*")):
+                    in_progress.append(f"{os.path.basename(trial_dir)}: {steps} of {args.steps} env steps")
                     continue
                 done += 1
-                ev = final[1]
-                members = [v["episode_return_mean"] for k, v in ev.items() if k.startswith("member_")]
+                scores = final_evaluation(trial_dir, args.final_episodes)
+                members = [v for k, v in scores.items() if k.startswith("member_")]
                 if members:
-                    cols["ensemble"].append(_score(ev, "ensemble"))
-                    cols["elite"].append(_score(ev, "elite"))
-                    cols["median"].append(_score(ev, "median"))
+                    for key in ("ensemble", "elite", "median"):
+                        cols[key].append(scores[key])
                     cols["mean"].append(sum(members) / len(members))
                     cols["best"].append(max(members))
                 else:
-                    cols["ppo"].append(_score(ev, "env_runners"))
+                    cols["ppo"].append(scores["policy"])
             rows.append(
                 f"| {env}-v5 | {algo} | {done}/{args.num_seeds} | "
                 + " | ".join(_mean_std(cols[k]) for k in ("ensemble", "elite", "median", "mean", "best", "ppo"))
                 + " |"
             )
     text = [
-        f"Learning benchmark: {args.steps} env steps per run, seeds 0..{args.num_seeds - 1}, final deterministic "
-        f"evaluation ({args.eval_episodes} episodes per policy) at the budget; mean +- std over finished seeds.",
+        f"Learning benchmark: {args.steps} env steps per run, seeds 0..{args.num_seeds - 1}. Final scores: the last "
+        f"checkpoint (at the budget) evaluated deterministically, {args.final_episodes} episodes per policy, one env "
+        "copy (`rllib-depo evaluate`'s code); mean +- std over finished seeds.",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, {args.num_env_runners} env runner(s), Python {platform.python_version()}.",
         f"Command: python benchmarks/learning.py --steps {args.steps} --num-seeds {args.num_seeds} --envs {' '.join(args.envs)} --algos {' '.join(args.algos)}",
         "",
@@ -169,6 +191,7 @@ def main(argv=None):
     p.add_argument("--eval-every", type=int, default=10, help="evaluate every N iterations (default 10 = 100k steps)")
     p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluated policy (default 5)")
     p.add_argument("--checkpoint-freq", type=int, default=5, help="checkpoint every N iterations (default 5)")
+    p.add_argument("--final-episodes", type=int, default=10, help="episodes per policy in the final evaluation of each run's last checkpoint (default 10)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs for Ray (default: all)")
     p.add_argument("--storage", default=DEFAULT_STORAGE, help=f"results folder (default {DEFAULT_STORAGE})")
     p.add_argument("--report-only", action="store_true", help="write the table and curves from existing results; train nothing")
@@ -179,27 +202,26 @@ def main(argv=None):
                 p.error(f"no tuned example tuned_examples/{env.lower()}-{algo.lower()}.yaml (envs: Hopper Walker2d HalfCheetah Ant Humanoid; algos: DEPO PPO IPPO)")
     if args.steps % 10000:
         p.error(f"--steps {args.steps} must be a multiple of the 10000-step train batch")
-    if (args.steps // 10000) % args.eval_every:
+    if args.eval_every < 1 or (args.steps // 10000) % args.eval_every:
         p.error(f"--eval-every {args.eval_every} must divide the {args.steps // 10000} iterations so the last evaluation is at the budget")
 
     if not args.report_only:
         import ray
 
-        from rllib_depo.experiments import run_experiment
+        from rllib_depo.experiments import run_experiment, unfinished
 
         experiments = build_experiments(args)
         ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
         try:
             for exp in experiments:
                 start = time.time()
-                grid = run_experiment(exp, storage_path=args.storage, checkpoint_freq=args.checkpoint_freq, num_samples=args.num_seeds, resume=True)
+                grid = run_experiment(exp, storage_path=args.storage, checkpoint_freq=args.checkpoint_freq, resume=True)
                 print(f"{exp.name}: {time.time() - start:.0f} s", flush=True)
                 report(args)  # keep the table current while the sweep runs
-                unfinished = [r for r in grid if (r.metrics or {}).get("num_env_steps_sampled_lifetime", 0) < args.steps]
-                if unfinished:
+                if unfinished(grid, exp.stop) or grid.errors:
                     # Ctrl-C (Tune stops its trials and returns) or failed trials: stop the
                     # sweep here; the same command continues it.
-                    print(f"{exp.name}: {len(unfinished)} trial(s) unfinished; stopping the sweep. Run the same command to continue.", flush=True)
+                    print(f"{exp.name}: trial(s) unfinished or failed; stopping the sweep. Run the same command to continue.", flush=True)
                     return 1
         finally:
             ray.shutdown()

@@ -58,9 +58,14 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
         )
     )
     ppo.debugging(seed=depo_config.seed)
+    # DEPO evaluates with one env copy per runner unless told otherwise (see
+    # DEPOConfig.get_evaluation_config_object); PPO gets the same.
+    eval_overrides = dict(depo_config.evaluation_config or {}) if isinstance(depo_config.evaluation_config, dict) else {}
+    eval_overrides.setdefault("num_envs_per_env_runner", 1)
     ppo.evaluation(
         evaluation_interval=depo_config.evaluation_interval,
         evaluation_duration=depo_config.evaluation_duration,
         evaluation_num_env_runners=depo_config.evaluation_num_env_runners,
+        evaluation_config=eval_overrides,
     )
     return ppo

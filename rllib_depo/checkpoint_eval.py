@@ -71,6 +71,9 @@ def load_checkpoint_config(path: str):
     args, _ = meta["ctor_args_and_kwargs"]
     state = args[0]
     config = AlgorithmConfig.from_state(state) if isinstance(state, dict) else state
+    from rllib_depo.experiments import check_env_exists
+
+    check_env_exists(config.env)  # e.g. an id registered only in the training script
     return algo_cls, config
 
 
@@ -97,7 +100,9 @@ class CheckpointPolicy:
         cfg.environment(env_config=env_config)
         cfg.env_runners(
             num_env_runners=0,
-            num_envs_per_env_runner=num_envs or (1 if render else self.num_members),
+            # One env copy: RLlib keeps the first N episodes that finish, which with
+            # several copies would favour short episodes.
+            num_envs_per_env_runner=num_envs or 1,
             create_env_on_local_worker=True,
         )
         cfg.learners(num_learners=0, num_gpus_per_learner=0)
@@ -202,7 +207,14 @@ def _grab_frame(sink_id, *, env, env_index, **kwargs):
     """``on_episode_start`` / ``on_episode_step``: keep sub-env 0's rendered frame."""
     sink = _FRAME_SINKS.get(sink_id)
     if sink is not None and sink._recording and env_index == 0:
-        frame = env.envs[env_index].render()
+        try:
+            frame = env.envs[env_index].render()
+        except Exception as e:  # no OpenGL backend (MuJoCo) or no rgb_array mode
+            raise UserInputError(
+                f"--video: rendering the env failed ({type(e).__name__}: {e}). MuJoCo renders "
+                "offscreen with MUJOCO_GL=egl (needs libEGL, e.g. an NVIDIA driver or Mesa) or "
+                "MUJOCO_GL=osmesa (software; Debian/Ubuntu package libosmesa6)."
+            ) from None
         if frame is not None:
             sink.frames.append(np.asarray(frame))
 

@@ -6,7 +6,8 @@
     rllib-depo keys DEPO
 
 Mistakes in what the user gave (a file, a key, a checkpoint, an env id) print one
-message and exit with status 2; a trial that fails during training exits with 1.
+message and exit with status 2; a trial that fails during training exits with 1, an
+interrupted run (Ctrl-C) with 130.
 """
 
 import argparse
@@ -16,7 +17,7 @@ from typing import List, Optional
 
 from rllib_depo.errors import UserInputError
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def _add_train(sub):
@@ -35,10 +36,10 @@ def _add_train(sub):
     p.add_argument("--stop", help="JSON object of stopping criteria merged over the file's, e.g. '{\"training_iteration\": 5}'")
     p.add_argument("--config", help="JSON object of config keys merged over the file's, e.g. '{\"num_env_runners\": 0}'")
     p.add_argument("--storage-path", help="where Tune writes results and checkpoints (default ~/ray_results)")
-    p.add_argument("--checkpoint-freq", type=int, default=0, help="checkpoint every N iterations (default 0: only at the end)")
+    p.add_argument("--checkpoint-freq", type=int, default=10, help="checkpoint every N iterations, and at the end (default 10; 0: only at the end)")
     p.add_argument("--num-samples", type=int, default=1, help="trials per experiment; with a seed, trial i uses seed + i (default 1)")
     p.add_argument("--seed", type=int, help="config seed (overrides the file's)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run of the same experiment name and storage path from its last checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run of the same experiment name and storage path from its last checkpoints, with the settings it was started with")
     p.add_argument("--num-cpus", type=int, help="CPUs for a local Ray instance (ignored when RAY_ADDRESS points at a cluster)")
     p.add_argument("--verbose", type=int, default=0, choices=[0, 1, 2], help="Tune's own console output (default 0: only this command's progress lines)")
     p.set_defaults(func=cmd_train)
@@ -121,10 +122,25 @@ def _init_ray(num_cpus: Optional[int]):
 
 
 def cmd_train(args) -> int:
-    from rllib_depo.experiments import load_experiments, parse_json_option, prepare, run_experiment, summarize
+    from rllib_depo.experiments import (
+        check_not_started,
+        experiment_dir,
+        load_experiments,
+        parse_json_option,
+        prepare,
+        run_experiment,
+        summarize,
+        unfinished,
+    )
 
     if args.checkpoint_freq < 0:
         raise UserInputError(f"--checkpoint-freq {args.checkpoint_freq} must be >= 0.")
+    if args.resume and (args.stop or args.config or args.seed is not None or args.num_samples != 1):
+        print(
+            "rllib-depo train: warning: --resume continues each run with the settings it was started "
+            "with; --stop, --config, --seed and --num-samples apply to experiments that start now.",
+            file=sys.stderr,
+        )
     specs = load_experiments(args.path)
     config_overrides = parse_json_option(args.config, "--config")
     stop_overrides = parse_json_option(args.stop, "--stop")
@@ -141,6 +157,15 @@ def cmd_train(args) -> int:
         )
         for name, spec in specs.items()
     ]
+    if not args.resume:
+        for exp in experiments:
+            check_not_started(exp, args.storage_path)
+    if os.environ.get("RAY_ADDRESS") and "://" not in (args.storage_path or ""):
+        print(
+            "rllib-depo train: warning: on a multi-node cluster Tune needs a storage path every node "
+            "can reach (a shared folder or a URI such as s3://bucket/results); give it with --storage-path.",
+            file=sys.stderr,
+        )
     import ray
 
     _init_ray(args.num_cpus)
@@ -151,7 +176,6 @@ def cmd_train(args) -> int:
                 exp,
                 storage_path=args.storage_path,
                 checkpoint_freq=args.checkpoint_freq,
-                num_samples=args.num_samples,
                 resume=args.resume,
                 verbose=args.verbose,
             )
@@ -159,6 +183,15 @@ def cmd_train(args) -> int:
                 print(line, flush=True)
             if grid.errors:
                 status = EXIT_FAILED
+            stopped = unfinished(grid, exp.stop)
+            if stopped:
+                # Tune handles Ctrl-C itself and returns: do not start the next experiment.
+                print(
+                    f"rllib-depo train: {exp.name} was interrupted ({len(stopped)} trial(s) unfinished); "
+                    f"run the same command with --resume to continue it from {experiment_dir(exp, args.storage_path)}.",
+                    file=sys.stderr,
+                )
+                return EXIT_INTERRUPTED
     finally:
         ray.shutdown()
     return status
@@ -250,7 +283,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"rllib-depo {args.command}: interrupted; `rllib-depo train ... --resume` continues a training run.", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

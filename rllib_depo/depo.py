@@ -203,6 +203,20 @@ class DEPOConfig(PPOConfig):
         return self
 
     @override(AlgorithmConfig)
+    def get_evaluation_config_object(self) -> Optional[AlgorithmConfig]:
+        eval_config = super().get_evaluation_config_object()
+        user = self.evaluation_config
+        if eval_config is not None and not (
+            isinstance(user, AlgorithmConfig) or (isinstance(user, dict) and "num_envs_per_env_runner" in user)
+        ):
+            # Episode-based evaluation keeps the first N episodes that finish: with
+            # several env copies per runner short ones (early falls) finish first and
+            # long ones are dropped. One copy per evaluation runner scores members
+            # and aggregations without that bias (set it in evaluation_config to change).
+            eval_config.num_envs_per_env_runner = 1
+        return eval_config
+
+    @override(AlgorithmConfig)
     def callbacks(self, *args, on_episode_end=NotProvided, **kwargs) -> Self:
         super().callbacks(*args, on_episode_end=on_episode_end, **kwargs)
         # Keep DEPO's per-member return logging next to the user's callbacks.

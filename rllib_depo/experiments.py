@@ -41,6 +41,18 @@ _REJECTED_CONFIG_KEYS = {
     "(e.g. model_config: {fcnet_hiddens: [256, 256], fcnet_activation: relu})",
 }
 
+# Old-style names `update_from_dict` translates (AlgorithmConfig._translate_special_keys).
+_OLD_ALIASES = (
+    "callbacks",
+    "create_env_on_driver",
+    "custom_eval_function",
+    "framework",
+    "input",
+    "lambda",
+    "num_cpus_for_driver",
+    "num_workers",
+)
+
 # Stopping criteria: Tune compares result[key] >= value after flattening with "/".
 # Scalars at the top of every RLlib result, then nested families (k = member index).
 _TOP_LEVEL_STOP_KEYS = (
@@ -100,6 +112,7 @@ class Experiment:
     config: Dict[str, Any]
     source: str = "<dict>"
     trainable: Any = field(default=None, repr=False)
+    num_samples: int = 1  # Tune's num_samples (seeds are a grid, see `seeded_trials`)
 
 
 # ---- loading ------------------------------------------------------------------
@@ -196,6 +209,7 @@ def valid_config_keys(algo_cls) -> List[str]:
     config = algo_cls.get_default_config()
     keys = {k for k in config.to_dict() if not k.startswith("_")}
     keys |= {config._translate_special_keys(k, warn_deprecated=False) for k in list(keys)}
+    keys |= set(_OLD_ALIASES) | {"train_batch_size_per_learner"}
     keys |= set(_RENAMED_CONFIG_KEYS)
     keys -= set(_REJECTED_CONFIG_KEYS)
     return sorted(keys)
@@ -244,7 +258,41 @@ def _first_variant(value):
 
 
 def _to_update_dict(config: Dict[str, Any]) -> Dict[str, Any]:
-    return {_RENAMED_CONFIG_KEYS.get(k, k): v for k, v in config.items()}
+    out = {_RENAMED_CONFIG_KEYS.get(k, k): v for k, v in config.items()}
+    if isinstance(out.get("evaluation_config"), dict):
+        out["evaluation_config"] = _to_update_dict(out["evaluation_config"])
+    return out
+
+
+def deep_merge(base: Dict[str, Any], overrides: Dict[str, Any]) -> Dict[str, Any]:
+    """``overrides`` over ``base``, merging nested mappings (model_config, evaluation_config)
+    key by key, as RLlib's old ``rllib train --config`` did."""
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict) and set(value) != {"grid_search"}:
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def seeded_trials(config: Dict[str, Any], seed: Optional[int], num_samples: int, where: str):
+    """(config, Tune num_samples): with a seed and M samples, one trial per seed
+    seed, seed + 1, ..., seed + M - 1 (a grid), so seeds never repeat."""
+    if not isinstance(num_samples, int) or num_samples < 1:
+        raise UserInputError(f"--num-samples {num_samples!r} must be an integer >= 1.")
+    config = dict(config)
+    if seed is not None:
+        config["seed"] = seed
+    if num_samples > 1 and isinstance(config.get("seed"), dict):
+        raise UserInputError(
+            f"{where}: the file searches over `seed` already ({config['seed']}); drop --num-samples "
+            "or the seed search."
+        )
+    if num_samples > 1 and isinstance(config.get("seed"), int):
+        config["seed"] = {"grid_search": [config["seed"] + i for i in range(num_samples)]}
+        return config, 1
+    return config, num_samples
 
 
 def prepare(
@@ -259,21 +307,14 @@ def prepare(
 ) -> Experiment:
     """Check one experiment completely (keys, values, env, spaces) before any work starts."""
     trainable = resolve_trainable(spec["run"], f"{source}: {name}")
-    config = dict(spec.get("config") or {})
-    config.update(config_overrides or {})
+    config = deep_merge(dict(spec.get("config") or {}), config_overrides or {})
     env = spec.get("env", config.pop("env", None))
     if env is None:
         raise UserInputError(f"{source}: experiment {name!r} needs `env:` (e.g. env: Hopper-v5).")
     stop = flatten_stop(dict(spec.get("stop") or {}))
     stop.update(flatten_stop(stop_overrides or {}))
     check_stop_keys(stop, f"{source}: {name}.stop")
-    if not isinstance(num_samples, int) or num_samples < 1:
-        raise UserInputError(f"--num-samples {num_samples!r} must be an integer >= 1.")
-    if seed is not None:
-        config["seed"] = seed
-    if num_samples > 1 and isinstance(config.get("seed"), int):
-        # One trial per seed: seed, seed + 1, ... (seeds never repeat across samples).
-        config["seed"] = {"grid_search": [config["seed"] + i for i in range(num_samples)]}
+    config, samples = seeded_trials(config, seed, num_samples, f"{source}: {name}")
 
     from ray.rllib.algorithms.algorithm import Algorithm
 
@@ -288,9 +329,12 @@ def prepare(
             preflight_env(trainable, check)
         except UserInputError:
             raise
-        except (ValueError, TypeError, KeyError) as e:
+        except (ValueError, TypeError, KeyError, AttributeError) as e:
             raise UserInputError(f"{source}: {name}: {e}") from None
-    return Experiment(name=name, run=spec["run"], env=env, stop=stop, config=_to_update_dict(config), source=source, trainable=trainable)
+    return Experiment(
+        name=name, run=spec["run"], env=env, stop=stop, config=_to_update_dict(config),
+        source=source, trainable=trainable, num_samples=samples,
+    )
 
 
 def check_env_exists(env) -> None:
@@ -361,31 +405,69 @@ def _fmt(x) -> str:
     return "     n/a" if x is None else f"{x:8.1f}"
 
 
+def resolve_storage_path(storage_path: Optional[str]) -> str:
+    """Tune's storage path: a URI (s3://, gs://, ...) as given, a local path absolute."""
+    path = storage_path or "~/ray_results"
+    return path if "://" in path else os.path.abspath(os.path.expanduser(path))
+
+
+def experiment_dir(exp: Experiment, storage_path: Optional[str]) -> str:
+    return resolve_storage_path(storage_path).rstrip("/") + "/" + exp.name
+
+
+def check_not_started(exp: Experiment, storage_path: Optional[str]) -> None:
+    """A new run must not write into a folder that holds another run of the same name."""
+    from ray import tune
+
+    exp_dir = experiment_dir(exp, storage_path)
+    if tune.Tuner.can_restore(exp_dir):
+        raise UserInputError(
+            f"{exp_dir} already holds a run of experiment {exp.name!r}. Add --resume to continue it, "
+            "or give another --storage-path (or move the folder) to start a new one; a second run "
+            "in the same folder would be mixed up with the first (e.g. counted as another seed)."
+        )
+
+
+def unfinished(grid, stop: Dict[str, Any]) -> List[str]:
+    """Trials that ended without an error and without meeting a stop criterion: Tune
+    stopped them (Ctrl-C, a session's end), and ``--resume`` would continue them."""
+    from ray.tune.utils import flatten_dict
+
+    if not stop:
+        return []
+    out = []
+    for result in grid:
+        if result.error:
+            continue
+        flat = flatten_dict(result.metrics or {}, delimiter="/")
+        if not any(isinstance(flat.get(k), (int, float)) and flat[k] >= v for k, v in stop.items()):
+            out.append(os.path.basename(result.path))
+    return out
+
+
 def run_experiment(
     exp: Experiment,
     *,
     storage_path: Optional[str] = None,
-    checkpoint_freq: int = 0,
-    num_samples: int = 1,
+    checkpoint_freq: int = 10,
     resume: bool = False,
     verbose: int = 0,
 ):
     """Run (or, with ``resume``, continue) one experiment with Tune; returns the ResultGrid."""
     from ray import tune
 
-    storage_path = os.path.abspath(os.path.expanduser(storage_path or "~/ray_results"))
-    exp_dir = os.path.join(storage_path, exp.name)
+    storage_path = resolve_storage_path(storage_path)
+    exp_dir = experiment_dir(exp, storage_path)
     if resume and tune.Tuner.can_restore(exp_dir):
         print(f"Resuming {exp.name} from {exp_dir}", flush=True)
         tuner = tune.Tuner.restore(exp_dir, trainable=exp.run, resume_unfinished=True, resume_errored=True)
         return tuner.fit()
     param_space = dict(exp.config)
     param_space["env"] = exp.env
-    samples = 1 if isinstance(param_space.get("seed"), dict) else num_samples
     tuner = tune.Tuner(
         exp.run,
         param_space=param_space,
-        tune_config=tune.TuneConfig(num_samples=samples),
+        tune_config=tune.TuneConfig(num_samples=exp.num_samples),
         run_config=tune.RunConfig(
             name=exp.name,
             storage_path=storage_path,

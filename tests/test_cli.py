@@ -217,6 +217,62 @@ def test_bad_tuned_example_is_one_clear_message(tmp_path, capsys, text, expected
     assert err.startswith("rllib-depo train: error: ") and "Traceback" not in err
 
 
+def test_config_overrides_merge_into_nested_mappings():
+    from rllib_depo.experiments import load_experiments, prepare
+
+    path = os.path.join(TUNED, "hopper-ppo.yaml")
+    ((name, spec),) = load_experiments(path).items()
+    exp = prepare(name, spec, path, config_overrides={"model_config": {"fcnet_activation": "tanh"}, "evaluation_config": {"explore": True}})
+    model = exp.config["_model_config"]
+    assert model == {"fcnet_hiddens": [256, 256], "fcnet_activation": "tanh", "free_log_std": True, "vf_share_layers": False}
+    assert exp.config["evaluation_config"] == {"explore": True, "num_envs_per_env_runner": 1}
+
+
+def test_old_style_aliases_and_nested_model_config_are_accepted(tmp_path):
+    from rllib_depo.experiments import load_experiments, prepare
+
+    text = GOOD.replace("num_policies: 2", "num_policies: 2, num_workers: 0, lambda: 0.9, evaluation_config: {model_config: {fcnet_hiddens: [8]}}")
+    path = _write(tmp_path, text)
+    ((name, spec),) = load_experiments(path).items()
+    exp = prepare(name, spec, path)
+    config = exp.trainable.get_default_config().update_from_dict(dict(exp.config, env=exp.env))
+    assert config.num_env_runners == 0 and config.lambda_ == 0.9
+    assert config.get_evaluation_config_object().model_config["fcnet_hiddens"] == [8]
+
+
+def test_seed_samples_are_distinct_seeds_and_a_seed_search_conflicts(tmp_path, capsys):
+    from rllib_depo.experiments import seeded_trials
+
+    assert seeded_trials({"lr": 1.0}, 7, 3, "x") == ({"lr": 1.0, "seed": {"grid_search": [7, 8, 9]}}, 1)
+    assert seeded_trials({}, None, 3, "x") == ({}, 3)
+    text = GOOD.replace("num_policies: 2", "num_policies: 2, seed: {grid_search: [0, 1]}")
+    assert main(["train", "file", _write(tmp_path, text), "--num-samples", "2"]) == EXIT_USAGE
+    assert "searches over `seed` already" in capsys.readouterr().err
+
+
+def test_a_second_run_into_the_same_folder_is_refused(small_run, capsys):
+    storage = str(small_run[0])
+    assert main(["train", "file", SMALL, "--storage-path", storage]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "already holds a run" in err and "--resume" in err
+
+
+def test_unfinished_trials_are_those_that_met_no_stop_criterion():
+    from types import SimpleNamespace as R
+
+    from rllib_depo.experiments import unfinished
+
+    grid = [
+        R(error=None, metrics={"training_iteration": 4, "env_runners": {"episode_return_mean": 1.0}}, path="/a/done"),
+        R(error=None, metrics={"training_iteration": 2, "env_runners": {"episode_return_mean": 900.0}}, path="/a/solved"),
+        R(error=None, metrics={"training_iteration": 2, "env_runners": {"episode_return_mean": 1.0}}, path="/a/stopped"),
+        R(error=RuntimeError("x"), metrics={"training_iteration": 1}, path="/a/failed"),
+    ]
+    stop = {"training_iteration": 4, "env_runners/episode_return_mean": 500}
+    assert unfinished(grid, stop) == ["stopped"]
+    assert unfinished(grid, {}) == []
+
+
 def test_bad_command_line_values(tmp_path, capsys):
     good = _write(tmp_path, GOOD)
     assert main(["train", "file", str(tmp_path / "missing.yaml")]) == EXIT_USAGE

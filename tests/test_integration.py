@@ -11,6 +11,7 @@ from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
 from ray.rllib.utils.numpy import convert_to_numpy
+from conftest import small_depo_config
 from rllib_depo import DEPO, DEPOConfig
 from rllib_depo.callbacks import unwrap_module
 from rllib_depo.depo import (
@@ -277,3 +278,17 @@ def test_ppo_baseline_uses_the_same_networks_and_settings(ray_session):
         assert finite(algo.train()["env_runners"][EPISODE_RETURN_MEAN])
     finally:
         algo.stop()
+
+
+def test_evaluation_runs_one_env_copy_per_runner_unless_set():
+    """RLlib keeps the first N episodes that finish: with K env copies per evaluation
+    runner, short episodes would be over-represented in every score."""
+    from rllib_depo import ppo_config_like
+
+    config = small_depo_config(k=3).evaluation(evaluation_interval=1)
+    assert config.num_envs_per_env_runner == 3
+    assert config.get_evaluation_config_object().num_envs_per_env_runner == 1
+    assert ppo_config_like(config).get_evaluation_config_object().num_envs_per_env_runner == 1
+    config.evaluation(evaluation_config={"num_envs_per_env_runner": 2, "explore": False})
+    assert config.get_evaluation_config_object().num_envs_per_env_runner == 2
+    assert ppo_config_like(config).get_evaluation_config_object().num_envs_per_env_runner == 2

@@ -27,6 +27,6 @@ ant-ippo:
     evaluation_interval: 20
     evaluation_duration: 5
     evaluation_num_env_runners: 1
-    evaluation_config: {explore: false}
+    evaluation_config: {explore: false, num_envs_per_env_runner: 1}
     num_policies: 5
     model_config: {fcnet_hiddens: [256, 256], fcnet_activation: relu}

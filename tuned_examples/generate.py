@@ -20,7 +20,9 @@ ENVS = {
 }
 
 # Table 7 (environment-agnostic) as config keys. 10 env runners x 5 env copies
-# (one per member) x 200 steps = the 10,000-step train batch.
+# (one per member) x 200 steps = the 10,000-step train batch. Evaluation runs one env
+# copy per runner: RLlib keeps the first N episodes that finish, which with several
+# copies favours short episodes.
 COMMON = """\
     num_env_runners: 10
     num_envs_per_env_runner: 5
@@ -38,7 +40,7 @@ COMMON = """\
     evaluation_interval: 20
     evaluation_duration: 5
     evaluation_num_env_runners: 1
-    evaluation_config: {{explore: false}}
+    evaluation_config: {{explore: false, num_envs_per_env_runner: 1}}
 """
 
 DEPO_ONLY = """\

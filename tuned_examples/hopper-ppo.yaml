@@ -26,5 +26,5 @@ hopper-ppo:
     evaluation_interval: 20
     evaluation_duration: 5
     evaluation_num_env_runners: 1
-    evaluation_config: {explore: false}
+    evaluation_config: {explore: false, num_envs_per_env_runner: 1}
     model_config: {fcnet_hiddens: [256, 256], fcnet_activation: relu, free_log_std: true, vf_share_layers: false}

@@ -26,7 +26,7 @@ walker2d-depo:
     evaluation_interval: 20
     evaluation_duration: 5
     evaluation_num_env_runners: 1
-    evaluation_config: {explore: false}
+    evaluation_config: {explore: false, num_envs_per_env_runner: 1}
     num_policies: 5
     tau: 0.005
     use_dvn: true

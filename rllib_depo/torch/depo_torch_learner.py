@@ -303,7 +303,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 for name, g in (("task gradient", flat_t), ("diversity gradient", flat_d), ("critic/DVN gradient", flat_o))
                 if g is not None and not bool(torch.isfinite(g[k]).all())
             ]
-            parts.append(f"member {k}: non-finite {', '.join(names)}")
+            parts.append(f"member {k}: non-finite {', '.join(names) or 'gradient norm (overflow past 3e38)'}")
         logger.warning(
             f"DEPO skipped an update of module {module_id!r}: {'; '.join(parts)}. The weights "
             "were left unchanged. Check the env's rewards/observations for inf/NaN and the "
