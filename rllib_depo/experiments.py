@@ -379,10 +379,10 @@ class ProgressPrinter(Callback):
 
     def on_trial_result(self, iteration, trials, trial, result, **info):
         from rllib_depo.depo import DIVERSITY_REWARD_MEAN, ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
-        from rllib_depo.plotting import evaluated
+        from rllib_depo.plotting import MEMBER_RETURN_KEY, evaluated
 
         runners = result.get("env_runners", {}) or {}
-        members = [v for k, v in runners.items() if re.fullmatch(r"member_\d+/" + EPISODE_RETURN_MEAN, k)]
+        members = [v for k, v in runners.items() if MEMBER_RETURN_KEY.match(k)]
         ev = (result.get("evaluation", {}) or {}) if evaluated(result) else {}
         ensemble = (ev.get(ENSEMBLE_EVAL) or ev.get("env_runners") or {}).get(EPISODE_RETURN_MEAN)
         learner = (result.get("learners", {}) or {}).get("default_policy", {}) or {}

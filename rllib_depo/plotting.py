@@ -203,7 +203,7 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
     rows = [by_step[s] for s in steps]
 
     members = sorted(
-        {int(m.group(1)) for r in rows for k in r.get(ENV_RUNNERS) or {} if (m := _MEMBER.match(k))}
+        {int(m.group(1)) for r in rows for k in r.get(ENV_RUNNERS) or {} if (m := MEMBER_RETURN_KEY.match(k))}
     )
     # Evaluation values only from the iterations that evaluated (RLlib repeats the
     # last evaluation's values in the next iteration's result).
@@ -242,7 +242,8 @@ def evaluated(result: dict) -> bool:
     return int(result.get("training_iteration", 0)) % int(interval) == 0
 
 
-_MEMBER = re.compile(r"^member_(\d+)/" + re.escape(EPISODE_RETURN_MEAN) + "$")
+# `env_runners` keys of the members' training returns: member_{k}/episode_return_mean.
+MEMBER_RETURN_KEY = re.compile(r"^member_(\d+)/" + re.escape(EPISODE_RETURN_MEAN) + "$")
 
 
 def _row_reduce(a: np.ndarray, fn) -> np.ndarray:
