@@ -35,9 +35,10 @@ from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
 K = 3
 
 
-def run_child(code, timeout, **env):
-    """Runs ``code`` in a fresh interpreter (own process group); kills the group on timeout."""
-    proc = spawn([sys.executable, "-c", textwrap.dedent(code)], **env)
+def run_child(code, timeout, args=(), **env):
+    """Runs ``code`` with ``args`` in a fresh interpreter (own process group); kills the
+    group on timeout."""
+    proc = spawn([sys.executable, "-c", textwrap.dedent(code), *map(str, args)], **env)
     try:
         out, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -368,22 +369,40 @@ print("TUNE_FINISHED")
 """
 
 
-@pytest.mark.timeout(600)
-def test_tune_restores_an_interrupted_trial_from_its_checkpoint(ray_session, tmp_path):
-    from ray import tune
+TUNE_RESTORE = """
+import json
+import sys
+import ray
+from ray import tune
+import rllib_depo  # registers "DEPO" with Tune
 
+ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False)
+results = tune.Tuner.restore(sys.argv[1], trainable="DEPO", resume_unfinished=True, resume_errored=True).fit()
+print("RESTORED" + json.dumps({
+    "num_errors": results.num_errors,
+    "training_iteration": results[0].metrics["training_iteration"],
+    "path": results[0].path,
+}))
+"""
+
+
+@pytest.mark.timeout(600)
+def test_tune_restores_an_interrupted_trial_from_its_checkpoint(tmp_path):
+    # Both the interrupted run and the restore run in their own processes with
+    # their own local Ray, as a user resuming after a crash would: the restore
+    # must not wait on resources held by this process's session.
     exp_dir = tmp_path / "interrupted"
     out = kill_after_checkpoints([sys.executable, "-c", TUNE_RUN, str(tmp_path)], exp_dir, 2)
     assert "TUNE_FINISHED" not in out
     interrupted_at = len(checkpoint_dirs(exp_dir))
     assert interrupted_at < 4
 
-    tuner = tune.Tuner.restore(str(exp_dir), trainable="DEPO", resume_unfinished=True, resume_errored=True)
-    results = tuner.fit()
-    assert results.num_errors == 0
-    result = results[0]
-    assert result.metrics["training_iteration"] == 4
-    with open(os.path.join(result.path, "result.json")) as f:
+    code, out = run_child(TUNE_RESTORE, 300, args=[exp_dir])
+    assert code == 0, out[-5000:]
+    restored = tagged_json(out, "RESTORED")
+    assert restored["num_errors"] == 0
+    assert restored["training_iteration"] == 4
+    with open(os.path.join(restored["path"], "result.json")) as f:
         rows = [json.loads(line) for line in f if line.strip()]
     resumed = [r for r in rows if r["iterations_since_restore"] == 1 and r["training_iteration"] > 1]
     # The restored trial went on from a checkpoint (iteration >= 2), not from 1.
