@@ -157,6 +157,27 @@ def test_seed_aggregation_by_hand(tmp_path):
     assert os.path.getsize(out) > 1000
 
 
+def test_runs_without_diversity_draw_no_diversity_curves(tmp_path):
+    # IPPO and use_diversity=False log diversity and similarity as 0 without
+    # computing them: a flat 0 curve would read as a measured "no diversity".
+    exp = tmp_path / "ippo"
+    rows = [_row(100, ens=5, div=0.0), _row(200, ens=6, div=0.0)]
+    # IPPO (its params.json, the settings given, need not say use_diversity) ...
+    _write_trial(exp, "IPPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2}, rows)
+    # ... and DEPO's no-diversity ablation.
+    _write_trial(exp, "DEPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2, "use_diversity": False}, rows)
+    runs = load_runs([str(exp)])
+    assert sorted(r.algorithm for r in runs) == ["DEPO", "IPPO"]
+    for run in runs:
+        assert run.curve(DIVERSITY) is None and run.curve(SIMILARITY) is None
+        assert run.curve(EVAL_ENSEMBLE) is not None
+    # The same rows from a run with diversity on are a (zero) measurement.
+    on = tmp_path / "depo"
+    _write_trial(on, "DEPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2}, [_row(100, div=0.0), _row(200, div=0.0)])
+    (run,) = load_runs([str(on)])
+    np.testing.assert_allclose(run.curve(DIVERSITY).mean, [0.0, 0.0])
+
+
 def test_bad_inputs_name_the_path(tmp_path):
     missing = tmp_path / "no_such_dir"
     with pytest.raises(UserInputError, match="no_such_dir"):
