@@ -13,8 +13,18 @@ iterations), missing experiments start. Ctrl-C (or a session's end) loses at
 most the iterations since the last checkpoint.
 
     python benchmarks/learning.py                          # Hopper + Walker2d, 3 seeds, 500k steps
+    python benchmarks/learning.py --num-cpus 6             # the 3 seeds at once (see below)
     python benchmarks/learning.py --report-only            # table + curves from what has finished
     python benchmarks/learning.py --envs Hopper --algos DEPO PPO --num-seeds 1 --steps 100000
+
+A trial asks Ray for 2 CPUs (the learner and its env runner), but it samples and
+learns in turn, so it keeps about one core busy. ``--num-cpus 6`` on a 2-core
+machine lets Tune run the 3 seeds of an experiment at once. Each trial keeps its
+own seed and processes and nothing in training depends on wall time, so only the
+speed should change (not checked bit for bit). Measured on 2 cores:
+two Hopper IPPO trials at once ran 18 s per iteration each, against 17 s for one
+alone, so 1.9x the env steps per second. Three Walker2d DEPO trials at once ran
+40 s per iteration each; one Hopper DEPO trial alone ran 17 s, so DEPO gains less.
 
 Writes ``{storage}/learning.md`` (mean +- std over seeds of the final
 evaluation: ensemble / elite / median / members for DEPO and IPPO, the policy
