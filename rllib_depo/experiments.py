@@ -19,6 +19,7 @@ key, the file and the nearest valid key, raised before Ray starts.
 
 import difflib
 import json
+import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -382,7 +383,10 @@ class ProgressPrinter(Callback):
         from rllib_depo.plotting import MEMBER_RETURN_KEY, evaluated
 
         runners = result.get("env_runners", {}) or {}
+        # Members with no finished episode this iteration report NaN; leave them
+        # out (Python's max() of a list holding NaN depends on the order).
         members = [v for k, v in runners.items() if MEMBER_RETURN_KEY.match(k)]
+        finite = [v for v in members if _finite(v)]
         ev = (result.get("evaluation", {}) or {}) if evaluated(result) else {}
         ensemble = (ev.get(ENSEMBLE_EVAL) or ev.get("env_runners") or {}).get(EPISODE_RETURN_MEAN)
         learner = (result.get("learners", {}) or {}).get("default_policy", {}) or {}
@@ -393,7 +397,7 @@ class ProgressPrinter(Callback):
             f"return {_fmt(runners.get(EPISODE_RETURN_MEAN))}",
         ]
         if members:
-            parts.append(f"best member {_fmt(max(members))}")
+            parts.append(f"best member {_fmt(max(finite) if finite else None)}")
         if ensemble is not None:
             parts.append(f"eval {'ensemble' if ENSEMBLE_EVAL in ev else 'return'} {_fmt(ensemble)}")
         if DIVERSITY_REWARD_MEAN in learner:
@@ -401,8 +405,12 @@ class ProgressPrinter(Callback):
         print("  ".join(parts), flush=True)
 
 
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
 def _fmt(x) -> str:
-    return "     n/a" if x is None else f"{x:8.1f}"
+    return f"{x:8.1f}" if _finite(x) else "     n/a"
 
 
 def resolve_storage_path(storage_path: Optional[str]) -> str:

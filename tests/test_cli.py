@@ -273,6 +273,24 @@ def test_unfinished_trials_are_those_that_met_no_stop_criterion():
     assert unfinished(grid, {}) == []
 
 
+def test_progress_line_best_member_skips_members_without_episodes(capsys):
+    from types import SimpleNamespace
+
+    from rllib_depo.experiments import ProgressPrinter
+
+    def line(member_returns):
+        runners = {f"member_{k}/episode_return_mean": v for k, v in enumerate(member_returns)}
+        result = {"training_iteration": 3, "num_env_steps_sampled_lifetime": 600, "env_runners": runners}
+        ProgressPrinter().on_trial_result(3, [], SimpleNamespace(trial_id="t"), result)
+        return capsys.readouterr().out
+
+    # A member without a finished episode reports NaN; the best is 514 in any order.
+    for order in ([math.nan, 514.0, 300.0], [514.0, math.nan, 300.0], [300.0, 514.0, math.nan]):
+        assert re.search(r"best member\s+514\.0\b", line(order)), order
+    assert re.search(r"best member\s+n/a", line([math.nan, math.nan]))
+    assert "return      n/a" in line([1.0])  # no overall return key: n/a, not an error
+
+
 def test_bad_command_line_values(tmp_path, capsys):
     good = _write(tmp_path, GOOD)
     assert main(["train", "file", str(tmp_path / "missing.yaml")]) == EXIT_USAGE
