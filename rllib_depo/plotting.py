@@ -216,10 +216,10 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
         SIMILARITY: [_get(r, LEARNERS, MODULE_ID, OBJECTIVE_SIMILARITY) for r in rows],
     }
     if algo == "IPPO" or params.get("use_diversity") is False:
-        # IPPO and the no-diversity ablation log these as 0 without computing them
-        # (no diversity reward, no g_d): not a measurement, so not a curve. (A Tune
-        # run's params.json holds the settings given, so IPPO's own default
-        # use_diversity=False is not in it.)
+        # IPPO and the no-diversity ablation compute neither (no r_d, no g_d). Their
+        # learners no longer log them, but results written before that hold zeros:
+        # not a measurement, so not a curve. (A Tune run's params.json holds the
+        # settings given, so IPPO's own default use_diversity=False is not in it.)
         del series[DIVERSITY], series[SIMILARITY]
     if members:
         per_member = np.array(

@@ -227,6 +227,29 @@ def test_without_diversity_only_the_task_gradient_trains_the_actor():
         assert torch.all(cos > 0.9999)
 
 
+@pytest.mark.parametrize(
+    "training, absent",
+    [
+        (dict(use_diversity=False), {"diversity_loss", "dvn_loss", "diversity_reward_mean", "objective_similarity"}),
+        (dict(use_dvn=False), {"dvn_loss"}),
+        (dict(), set()),
+    ],
+)
+def test_metrics_a_run_does_not_compute_are_not_logged(training, absent):
+    # A logged 0 would read as a measured "no diversity" in results and plots.
+    cfg, learner, eps = build(**training)
+    stats = learner.update(episodes=copy.deepcopy(eps), num_epochs=1, minibatch_size=450)[DEFAULT_MODULE_ID]
+    per_member = {"task_loss", "vf_loss", "kl", "mean_ratio", "diversity_loss", "dvn_loss",
+                  "diversity_reward_mean", "objective_similarity"}
+    for name in per_member:
+        for k in range(K):
+            assert (f"member_{k}/{name}" in stats) == (name not in absent), (name, k)
+    for name in ("diversity_reward_mean", "objective_similarity"):
+        assert (name in stats) == (name not in absent), name
+    if not absent:
+        assert float(stats["diversity_reward_mean"].peek()) > 0  # measured, and Eq. 19's r_d >= 0
+
+
 def test_ippo_is_depo_without_sharing_diversity_or_tsc():
     cfg, learner, eps = build(config_cls=IPPOConfig)
     assert (cfg.use_data_sharing, cfg.use_diversity, cfg.use_two_side_clip) == (False, False, False)

@@ -45,7 +45,10 @@ def finite(x):
     return isinstance(x, (int, float, np.floating, np.integer)) and math.isfinite(float(x))
 
 
-def check_result(result, k=K, evaluated=False):
+DIVERSITY_ONLY = {"diversity_loss", "dvn_loss", "diversity_reward_mean", "objective_similarity"}
+
+
+def check_result(result, k=K, evaluated=False, diversity=True):
     runners = result["env_runners"]
     assert finite(runners[EPISODE_RETURN_MEAN])
     for m in range(k):
@@ -54,8 +57,14 @@ def check_result(result, k=K, evaluated=False):
     learner = result["learners"][DEFAULT_MODULE_ID]
     for m in range(k):
         for name in MEMBER_LEARNER_METRICS:
-            assert finite(learner[member_key(m, name)]), member_key(m, name)
-    assert finite(learner[DIVERSITY_REWARD_MEAN]) and learner[DIVERSITY_REWARD_MEAN] >= 0
+            if diversity or name not in DIVERSITY_ONLY:
+                assert finite(learner[member_key(m, name)]), member_key(m, name)
+            else:  # not computed, so not logged
+                assert member_key(m, name) not in learner, member_key(m, name)
+    if diversity:
+        assert finite(learner[DIVERSITY_REWARD_MEAN]) and learner[DIVERSITY_REWARD_MEAN] >= 0
+    else:
+        assert DIVERSITY_REWARD_MEAN not in learner
     if evaluated:
         ev = result["evaluation"]
         for name in [ENSEMBLE_EVAL] + [f"member_{m}" for m in range(k)]:
@@ -247,7 +256,7 @@ def test_ippo_trains_evaluates_members_and_aggregations_and_restores(ray_session
     algo = config.build_algo()
     try:
         result = algo.train()
-        check_result(result, evaluated=True)
+        check_result(result, evaluated=True, diversity=False)
         for name in ("median", "elite", "voting"):
             assert finite(result["evaluation"][name][EPISODE_RETURN_MEAN])
         algo.save_to_path(str(tmp_path))

@@ -31,7 +31,9 @@ from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 from rllib_depo import objectives
 from rllib_depo.depo import (
     BETA,
+    DIVERSITY_LOSS,
     DIVERSITY_REWARD_MEAN,
+    DVN_LOSS,
     KL,
     KL_COEFF,
     LEARNER_METRICS,
@@ -364,14 +366,24 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                     module.target_actor.parameters(), module.actor.parameters(), config.tau
                 )
             values = means.cpu().numpy()
+            # What this run does not compute (zeros in `values`) is not logged: a 0
+            # would read as a measurement in results and plots.
+            unmeasured = (
+                {DIVERSITY_LOSS, DVN_LOSS, DIVERSITY_REWARD_MEAN, OBJECTIVE_SIMILARITY}
+                if not config.use_diversity
+                else set() if config.use_dvn else {DVN_LOSS}
+            )
             logged = {}
             for m, name in enumerate(LEARNER_METRICS):
+                if name in unmeasured:
+                    continue
                 for k in range(module.num_members):
                     logged[member_key(k, name)] = float(values[m, k])
             for k, c in enumerate(coeffs.detach().cpu().numpy()):
                 logged[member_key(k, KL_COEFF)] = float(c)
-            logged[DIVERSITY_REWARD_MEAN] = float(values[LEARNER_METRICS.index(DIVERSITY_REWARD_MEAN)].mean())
-            logged[OBJECTIVE_SIMILARITY] = float(values[LEARNER_METRICS.index(OBJECTIVE_SIMILARITY)].mean())
+            if config.use_diversity:
+                for name in (DIVERSITY_REWARD_MEAN, OBJECTIVE_SIMILARITY):  # Figs. 5, 7
+                    logged[name] = float(values[LEARNER_METRICS.index(name)].mean())
             logged[SKIPPED_UPDATES] = self._depo_skipped_updates.pop(module_id, 0)
             if config.use_diversity and config.fusion != "bisector":
                 beta = self.adapt_fusion_beta(module_id, values[LEARNER_METRICS.index(DIVERSITY_REWARD_MEAN)])
