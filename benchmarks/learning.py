@@ -1,109 +1,260 @@
-"""Learning benchmark: DEPO vs PPO vs IPPO at the same env-step budget and seeds.
+"""Learning study: which of DEPO's small-budget remedies make the ensemble earn its keep.
 
-Each (env, algorithm) pair is one Tune experiment built from its tuned example
-(``tuned_examples/{env}-{algo}.yaml``: the paper's Tables 6 and 7) with only
-these changes: the budget (``--steps``), the env runners this machine has
-(``--num-env-runners``, default 1, with the same 10,000-step train batch) and
-evaluation every ``--eval-every`` iterations (the last one at the budget).
-Seeds 0 .. N-1 are the experiment's trials.
+A benchmark, not a test. Every run is a Tune experiment (one per env and variant,
+the seeds its trials) below ``--storage``; the sweep resumes after any interruption:
+finished experiments are kept, unfinished trials continue from their last checkpoint
+(every ``--checkpoint-freq`` iterations), missing ones start. Each finished
+experiment's final scores are written to ``{storage}/{phase}/{name}/final.json`` at
+once, and ``--report`` turns all of them into ``docs/learning.json``,
+``docs/learning.md`` and curves.
 
-The sweep resumes: run the same command again and finished trials are kept,
-unfinished ones continue from their last checkpoint (every ``--checkpoint-freq``
-iterations), missing experiments start. Ctrl-C (or a session's end) loses at
-most the iterations since the last checkpoint.
+Phases (``PHASES``):
 
-    python benchmarks/learning.py                          # Hopper + Walker2d, 3 seeds, 500k steps
-    python benchmarks/learning.py --num-cpus 6             # the 3 seeds at once (see below)
-    python benchmarks/learning.py --report-only            # table + curves from what has finished
-    python benchmarks/learning.py --envs Hopper --algos DEPO PPO --num-seeds 1 --steps 100000
+- ``screening``: Hopper-v5 and Walker2d-v5, 300k env steps, seeds 0-1: DEPO with the
+  paper's mechanisms, each remedy alone, all remedies, all but one; PPO with and
+  without its KL penalty and gradient clip (PPO's settings are chosen for PPO).
+- ``confirmation``: Hopper-v5 and Walker2d-v5, 1M env steps, seeds 0-2: DEPO with
+  the chosen defaults, DEPO with the paper's mechanisms, PPO, IPPO.
 
-A trial asks Ray for 2 CPUs (the learner and its env runner), but it samples and
-learns in turn, so it keeps about one core busy. ``--num-cpus 6`` on a 2-core
-machine lets Tune run the 3 seeds of an experiment at once. Each trial keeps its
-own seed and processes and nothing in training depends on wall time, so only the
-speed should change (not checked bit for bit). Measured on 2 cores:
-two Hopper IPPO trials at once ran 18 s per iteration each, against 17 s for one
-alone, so 1.9x the env steps per second. Three Walker2d DEPO trials at once ran
-40 s per iteration each; one Hopper DEPO trial alone ran 17 s, so DEPO gains less.
+All variants share ``BASE``: the PPO paper's MuJoCo settings (Schulman et al.
+2017, Table 3: 2048-step batches, here 2000 = 5 env copies x 400, Adam 3e-4,
+10 epochs, minibatch 64, gamma 0.99, lambda 0.95, clip 0.2, 64x64 tanh networks)
+with RLlib's adaptive KL penalty (0.2, target 0.01). Variants differ only in the
+settings their entry names.
 
-Writes ``{storage}/learning.md`` (mean +- std over seeds of the final
-evaluation: ensemble / elite / median / members for DEPO and IPPO, the policy
-for PPO) and ``{storage}/learning_{env}.png`` (`rllib-depo plot` of the env's
-experiments).
+Two workers run at once (``--workers 2``, one trial each: a trial keeps about one
+core busy, so 2 on 2 cores), each in its own process with its own Ray, taking the
+next experiment nobody holds (a claim file per experiment, freed when its process
+dies). Run the sweep from a separate copy of the tree (``git worktree add``) so
+edits cannot reach running workers.
+
+    python benchmarks/learning.py --phase screening --workers 2     # run / resume
+    python benchmarks/learning.py --phase screening --status        # what is done
+    python benchmarks/learning.py --report                          # docs/learning.*
+
+Final scores: each trial's last checkpoint (at the budget), evaluated with
+``rllib-depo evaluate``'s code in the worker: one env copy, deterministic,
+``--final-episodes`` (10) episodes per policy (every member and aggregation for
+DEPO / IPPO, the policy for PPO), seed 10000 (episodes unseen in training).
 """
 
 import argparse
+import contextlib
+import errno
+import fcntl
 import glob
 import json
 import math
 import os
 import platform
+import subprocess
 import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DEFAULT_STORAGE = os.path.join(ROOT, "benchmarks", "results", "learning")
+DEFAULT_STORAGE = os.path.join(ROOT, "benchmarks", "results", "study")
+DOCS = os.path.join(ROOT, "docs")
+
+# ---- what is run ----------------------------------------------------------------
+
+# Shared by every variant: the PPO paper's MuJoCo settings (see the module docstring).
+BASE = {
+    "train_batch_size": 2000,
+    "minibatch_size": 64,
+    "num_epochs": 10,
+    "lr": 3e-4,
+    "gamma": 0.99,
+    "lambda_": 0.95,
+    "clip_param": 0.2,
+    "vf_clip_param": float("inf"),
+    "entropy_coeff": 0.0,
+    "use_kl_loss": True,
+    "kl_coeff": 0.2,
+    "kl_target": 0.01,
+    "grad_clip": 10.0,
+}
+MODEL = {"fcnet_hiddens": [64, 64], "fcnet_activation": "tanh"}
+NUM_POLICIES = 5
+
+# DEPO's mechanisms as the paper has them (Eqs. 12-14, 19, 21, Table 7), written out
+# so that the study does not depend on DEPOConfig's defaults.
+PAPER = {
+    "kl_reference": "behaviour",
+    "bounded_diversity": False,
+    "grad_clip_scope": "member",
+    "tau": 0.005,
+    "observation_filter": "NoFilter",
+}
+REMEDIES = {
+    "obsnorm": {"observation_filter": "MeanStdFilter"},
+    "klown": {"kl_reference": "own"},
+    "bounded": {"bounded_diversity": True},
+    "clipnet": {"grad_clip_scope": "network"},
+    "tau05": {"tau": 0.05},
+}
+ALL = {k: v for r in REMEDIES.values() for k, v in r.items()}
+# PPO (and IPPO) observe through the same filter as the DEPO variants they face.
+PPO_BASE = {"observation_filter": "MeanStdFilter"}
 
 
-def experiment_name(env: str, algo: str, steps: int) -> str:
-    return f"{env.lower()}-{algo.lower()}-{steps // 1000}k"
+def _variants():
+    v = {"depo-paper": ("DEPO", dict(PAPER))}
+    for name, remedy in REMEDIES.items():
+        v[f"depo-{name}"] = ("DEPO", {**PAPER, **remedy})
+    v["depo-all"] = ("DEPO", {**PAPER, **ALL})
+    for name, remedy in REMEDIES.items():
+        v[f"depo-all-no-{name}"] = ("DEPO", {**PAPER, **{k: x for k, x in ALL.items() if k not in remedy}})
+    v["ppo"] = ("PPO", dict(PPO_BASE))
+    v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
+    v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
+    v["ippo"] = ("IPPO", dict(PPO_BASE))
+    return v
 
 
-def build_experiments(args):
-    from rllib_depo.experiments import load_experiments, prepare
+VARIANTS = _variants()
 
-    out = []
-    for env in args.envs:
-        for algo in args.algos:
-            path = os.path.join(ROOT, "tuned_examples", f"{env.lower()}-{algo.lower()}.yaml")
-            ((_, spec),) = load_experiments(path).items()
-            overrides = {
-                "num_env_runners": args.num_env_runners,
-                "evaluation_num_env_runners": 0,
-                "evaluation_interval": args.eval_every,
-                "evaluation_duration": args.eval_episodes,
-            }
-            exp = prepare(
-                experiment_name(env, algo, args.steps),
-                spec,
-                path,
-                config_overrides=overrides,
-                stop_overrides={"num_env_steps_sampled_lifetime": args.steps},
-                seed=0,
-                num_samples=args.num_seeds,
-            )
-            out.append(exp)
-    return out
-
-
-# ---- report -------------------------------------------------------------------
-
-
-def _last_steps(trial_dir) -> int:
-    """Env steps of a trial's last result (0 if it has none)."""
-    steps = 0
-    path = os.path.join(trial_dir, "result.json")
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    steps = json.loads(line).get("num_env_steps_sampled_lifetime", steps)
-                except json.JSONDecodeError:
-                    continue
-    return steps
+PHASES = {
+    "screening": {
+        "envs": ("Hopper", "Walker2d"),
+        "steps": 300_000,
+        "seeds": (0, 1),
+        "eval_every": None,  # final checkpoints are what count
+        # In the order they run: the baseline, each remedy, all of them, PPO, then
+        # all-but-one (which remedy the combination needs).
+        "variants": (
+            "depo-paper", "depo-all", "ppo",
+            "depo-obsnorm", "depo-klown", "depo-bounded", "depo-clipnet", "depo-tau05",
+            "ppo-nokl", "ppo-noclip",
+            "depo-all-no-obsnorm", "depo-all-no-klown", "depo-all-no-bounded",
+            "depo-all-no-clipnet", "depo-all-no-tau05",
+        ),
+    },
+    # A minute's check of the whole pipeline (claims, Tune, final scores, report).
+    "smoke": {
+        "envs": ("Hopper",),
+        "steps": 4000,
+        "seeds": (0,),
+        "eval_every": 1,
+        "variants": ("depo-all", "ppo"),
+    },
+    "confirmation": {
+        "envs": ("Hopper", "Walker2d"),
+        "steps": 1_000_000,
+        "seeds": (0, 1, 2),
+        "eval_every": 50,  # iterations (100k env steps): curves only
+        "variants": ("depo", "depo-paper", "ppo", "ippo"),
+    },
+}
 
 
-def final_evaluation(trial_dir, episodes):
-    """Scores of a finished trial's last checkpoint, with `rllib-depo evaluate`'s code:
-    one env copy (unbiased episode counting), deterministic, ``episodes`` episodes per
-    policy: every member and aggregation for DEPO / IPPO, the policy for PPO. Cached in
-    ``final_evaluation.json`` next to the trial's results."""
-    cache = os.path.join(trial_dir, "final_evaluation.json")
-    if os.path.exists(cache):
-        with open(cache) as f:
-            cached = json.load(f)
-        if cached.get("episodes") == episodes:
-            return cached["scores"]
+def experiment_name(env: str, variant: str) -> str:
+    return f"{env.lower()}-{variant}"
+
+
+def make_config(env: str, variant: str, eval_every):
+    """The AlgorithmConfig of one variant (seed set by Tune's grid)."""
+    from rllib_depo import DEPOConfig, IPPOConfig, ppo_config_like
+
+    algo, settings = VARIANTS[variant]
+    settings = dict(settings)
+    obs_filter = settings.pop("observation_filter", "NoFilter")
+    cls = IPPOConfig if algo == "IPPO" else DEPOConfig
+    config = (
+        cls()
+        .environment(f"{env}-v5")
+        .env_runners(num_env_runners=0, num_envs_per_env_runner=NUM_POLICIES, observation_filter=obs_filter)
+        .training(num_policies=NUM_POLICIES, **{**BASE, **settings})
+        .rl_module(model_config=dict(MODEL))
+        .evaluation(
+            evaluation_interval=eval_every,
+            evaluation_duration=3,
+            # A remote evaluation runner: RLlib syncs MeanStdFilter statistics only to
+            # remote ones (PPO has no fix for a local one; DEPO has, see DEPO.evaluate).
+            evaluation_num_env_runners=1 if eval_every else 0,
+        )
+    )
+    return ppo_config_like(config) if algo == "PPO" else config
+
+
+def build_experiment(phase: str, env: str, variant: str):
+    from rllib_depo.experiments import Experiment
+
+    spec = PHASES[phase]
+    config = make_config(env, variant, spec["eval_every"]).to_dict()
+    config["seed"] = {"grid_search": list(spec["seeds"])}
+    algo = VARIANTS[variant][0]
+    return Experiment(
+        name=experiment_name(env, variant),
+        run=algo,
+        env=f"{env}-v5",
+        stop={"num_env_steps_sampled_lifetime": spec["steps"]},
+        config=config,
+        source=f"benchmarks/learning.py ({phase})",
+    )
+
+
+# ---- claims: which worker runs which experiment ----------------------------------
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except OSError as e:
+        return e.errno == errno.EPERM
+    return True
+
+
+@contextlib.contextmanager
+def _locked(path):
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def claim(phase_dir: str, name: str) -> bool:
+    """Takes experiment ``name`` for this process unless a live process holds it."""
+    os.makedirs(phase_dir, exist_ok=True)
+    path = os.path.join(phase_dir, f".{name}.claim")
+    with _locked(os.path.join(phase_dir, ".claims.lock")):
+        if os.path.exists(path):
+            try:
+                pid = int(open(path).read().strip() or 0)
+            except ValueError:
+                pid = 0
+            if pid and pid != os.getpid() and _alive(pid):
+                return False
+        with open(path, "w") as f:
+            f.write(str(os.getpid()))
+    return True
+
+
+def release(phase_dir: str, name: str) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(os.path.join(phase_dir, f".{name}.claim"))
+
+
+# ---- final scores ----------------------------------------------------------------
+
+
+def trial_dirs(exp_dir: str):
+    return sorted(os.path.dirname(p) for p in glob.glob(os.path.join(exp_dir, "*", "result.json")))
+
+
+def _last_result(trial_dir: str) -> dict:
+    last = {}
+    with open(os.path.join(trial_dir, "result.json")) as f:
+        for line in f:
+            with contextlib.suppress(json.JSONDecodeError):
+                last = json.loads(line)
+    return last
+
+
+def final_scores(trial_dir: str, episodes: int) -> dict:
+    """The last checkpoint's scores: every member and aggregation (DEPO, IPPO) or the
+    policy (PPO), ``episodes`` deterministic episodes each on one env copy."""
     from rllib_depo.checkpoint_eval import CheckpointPolicy
     from rllib_depo.depo import AGGREGATIONS, EVAL_AGGREGATIONS
 
@@ -119,123 +270,222 @@ def final_evaluation(trial_dir, episodes):
             scores = {"policy": policy.run(episodes).mean}
     finally:
         policy.close()
-    with open(cache, "w") as f:
-        json.dump({"episodes": episodes, "checkpoint": os.path.basename(ckpt), "scores": scores}, f)
-    return scores
+    return {"checkpoint": os.path.basename(ckpt), "scores": scores}
 
 
-def _mean_std(values):
+def row(phase: str, env: str, variant: str, seed, env_steps: int, scores: dict) -> dict:
+    """One row of docs/learning.json (null where a column does not apply)."""
+    members = [v for k, v in sorted(scores.items()) if k.startswith("member_")]
+    algo = VARIANTS[variant][0]
+    get = scores.get
+    return {
+        "phase": phase,
+        "env": f"{env}-v5",
+        "algo": algo,
+        "preset": variant,
+        "seed": seed,
+        "env_steps": env_steps,
+        "ensemble": get("ensemble"),
+        "elite": get("elite"),
+        "median": get("median"),
+        "voting": get("voting"),
+        "mean_member": sum(members) / len(members) if members else None,
+        "best_member": max(members) if members else None,
+        "members": members or None,
+        "policy": get("policy"),
+    }
+
+
+def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> None:
+    """Final scores of every trial of a finished experiment -> ``final.json``."""
+    rows = []
+    for t in trial_dirs(exp_dir):
+        last = _last_result(t)
+        seed = (last.get("config") or {}).get("seed")
+        if seed is None:
+            with open(os.path.join(t, "params.json")) as f:
+                seed = json.load(f).get("seed")
+        start = time.time()
+        scored = final_scores(t, episodes)
+        r = row(phase, env, variant, seed, int(last.get("num_env_steps_sampled_lifetime", 0)), scored["scores"])
+        r["checkpoint"] = scored["checkpoint"]
+        r["train_time_s"] = round(float(last.get("time_total_s", 0.0)), 1)
+        r["eval_time_s"] = round(time.time() - start, 1)
+        rows.append(r)
+        print(f"{experiment_name(env, variant)} seed {seed}: {json.dumps(scored['scores'])}", flush=True)
+    with open(os.path.join(exp_dir, "final.json"), "w") as f:
+        json.dump({"episodes": episodes, "rows": rows}, f, indent=1)
+
+
+# ---- workers ---------------------------------------------------------------------
+
+
+def jobs(phase: str):
+    spec = PHASES[phase]
+    return [(env, v) for v in spec["variants"] for env in spec["envs"]]
+
+
+def worker(args) -> int:
+    import ray
+
+    from rllib_depo.experiments import run_experiment, unfinished
+
+    phase_dir = os.path.join(args.storage, args.phase)
+    ray.init(address="local", num_cpus=2 if PHASES[args.phase]["eval_every"] else 1,
+             include_dashboard=False, log_to_driver=False)
+    try:
+        for env, variant in jobs(args.phase):
+            name = experiment_name(env, variant)
+            exp_dir = os.path.join(phase_dir, name)
+            if os.path.exists(os.path.join(exp_dir, "final.json")) or not claim(phase_dir, name):
+                continue
+            try:
+                start = time.time()
+                exp = build_experiment(args.phase, env, variant)
+                grid = run_experiment(exp, storage_path=phase_dir, checkpoint_freq=args.checkpoint_freq,
+                                      resume=True, num_to_keep=2)
+                if unfinished(grid, exp.stop) or grid.errors:
+                    print(f"{name}: trial(s) unfinished or failed; run the same command to continue.", flush=True)
+                    return 1
+                finish(args.phase, env, variant, exp_dir, args.final_episodes)
+                print(f"{name}: done in {time.time() - start:.0f} s", flush=True)
+            finally:
+                release(phase_dir, name)
+    finally:
+        ray.shutdown()
+    return 0
+
+
+def run_workers(args) -> int:
+    """``--workers N``: N worker processes, each logging to ``{phase}/worker_{i}.log``."""
+    phase_dir = os.path.join(args.storage, args.phase)
+    os.makedirs(phase_dir, exist_ok=True)
+    procs = []
+    for i in range(args.workers):
+        log = open(os.path.join(phase_dir, f"worker_{i}.log"), "a")
+        cmd = [sys.executable, os.path.abspath(__file__), "--phase", args.phase, "--worker",
+               "--storage", args.storage, "--checkpoint-freq", str(args.checkpoint_freq),
+               "--final-episodes", str(args.final_episodes)]
+        procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT))
+        time.sleep(5)  # let the first claim its experiment before the next starts
+    return max(p.wait() for p in procs)
+
+
+def status(args) -> str:
+    phase_dir = os.path.join(args.storage, args.phase)
+    lines = []
+    for env, variant in jobs(args.phase):
+        exp_dir = os.path.join(phase_dir, experiment_name(env, variant))
+        if os.path.exists(os.path.join(exp_dir, "final.json")):
+            state = "done"
+        else:
+            steps = [_last_result(t).get("num_env_steps_sampled_lifetime", 0) for t in trial_dirs(exp_dir)]
+            state = f"{len(steps)} trial(s) started, env steps {steps}" if steps else "not started"
+        lines.append(f"{experiment_name(env, variant):32s} {state}")
+    return "\n".join(lines)
+
+
+# ---- report ----------------------------------------------------------------------
+
+
+def load_rows(storage: str):
+    rows = []
+    for phase in PHASES:
+        for path in sorted(glob.glob(os.path.join(storage, phase, "*", "final.json"))):
+            with open(path) as f:
+                rows += json.load(f)["rows"]
+    return rows
+
+
+def _stats(values):
     values = [v for v in values if v is not None and math.isfinite(v)]
     if not values:
-        return "n/a"
+        return None
     m = sum(values) / len(values)
-    s = math.sqrt(sum((v - m) ** 2 for v in values) / len(values))
-    return f"{m:.0f} +- {s:.0f}"
+    return m, math.sqrt(sum((v - m) ** 2 for v in values) / len(values)), len(values)
+
+
+def _fmt(s):
+    return "n/a" if s is None else f"{s[0]:.0f} +- {s[1]:.0f}"
+
+
+COLUMNS = ("ensemble", "elite", "median", "voting", "mean_member", "best_member", "policy")
+
+
+def table(rows, phase: str) -> str:
+    out = [
+        "| env | variant | seeds | " + " | ".join(COLUMNS) + " | ensemble - best member |",
+        "|" + " --- |" * (len(COLUMNS) + 4),
+    ]
+    spec = PHASES[phase]
+    for env in spec["envs"]:
+        for variant in spec["variants"]:
+            sel = [r for r in rows if r["phase"] == phase and r["env"] == f"{env}-v5" and r["preset"] == variant]
+            if not sel:
+                continue
+            gap = _stats([r["ensemble"] - r["best_member"] for r in sel if r["ensemble"] is not None])
+            out.append(
+                f"| {env}-v5 | {variant} | {len(sel)} | "
+                + " | ".join(_fmt(_stats([r[c] for r in sel])) for c in COLUMNS)
+                + f" | {_fmt(gap)} |"
+            )
+    return "\n".join(out)
 
 
 def report(args) -> str:
-    rows = []
-    header = "| env | algorithm | seeds done | ensemble (Eq. 6) | elite | median | mean member | best member | PPO policy |"
-    rows.append(header)
-    rows.append("|" + " --- |" * 9)
-    in_progress = []
-    for env in args.envs:
-        for algo in args.algos:
-            exp_dir = os.path.join(args.storage, experiment_name(env, algo, args.steps))
-            cols = {k: [] for k in ("ensemble", "elite", "median", "mean", "best", "ppo")}
-            done = 0
-            for trial in sorted(glob.glob(os.path.join(exp_dir, "*", "result.json"))):
-                trial_dir = os.path.dirname(trial)
-                steps = _last_steps(trial_dir)
-                if steps < args.steps or not glob.glob(os.path.join(trial_dir, "checkpoint_*")):
-                    in_progress.append(f"{os.path.basename(trial_dir)}: {steps} of {args.steps} env steps")
-                    continue
-                done += 1
-                scores = final_evaluation(trial_dir, args.final_episodes)
-                members = [v for k, v in scores.items() if k.startswith("member_")]
-                if members:
-                    for key in ("ensemble", "elite", "median"):
-                        cols[key].append(scores[key])
-                    cols["mean"].append(sum(members) / len(members))
-                    cols["best"].append(max(members))
-                else:
-                    cols["ppo"].append(scores["policy"])
-            rows.append(
-                f"| {env}-v5 | {algo} | {done}/{args.num_seeds} | "
-                + " | ".join(_mean_std(cols[k]) for k in ("ensemble", "elite", "median", "mean", "best", "ppo"))
-                + " |"
-            )
-    text = [
-        f"Learning benchmark: {args.steps} env steps per run, seeds 0..{args.num_seeds - 1}. Final scores: the last "
-        f"checkpoint (at the budget) evaluated deterministically, {args.final_episodes} episodes per policy, one env "
-        "copy (`rllib-depo evaluate`'s code); mean +- std over finished seeds.",
-        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, {args.num_env_runners} env runner(s), Python {platform.python_version()}.",
-        f"Command: python benchmarks/learning.py --steps {args.steps} --num-seeds {args.num_seeds} --envs {' '.join(args.envs)} --algos {' '.join(args.algos)}",
-        "",
-        *rows,
+    rows = load_rows(args.storage)
+    os.makedirs(DOCS, exist_ok=True)
+    with open(os.path.join(DOCS, "learning.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    parts = [
+        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}. "
+        "Final scores: each trial's last checkpoint, deterministic, one env copy, "
+        "10 episodes per policy; mean +- std over seeds.",
     ]
-    if in_progress:
-        text += ["", "Not finished yet (the next run of the command continues them):", *[f"- {t}" for t in in_progress]]
-    out = "\n".join(text) + "\n"
-    os.makedirs(args.storage, exist_ok=True)
-    with open(os.path.join(args.storage, "learning.md"), "w") as f:
-        f.write(out)
-    dirs = [d for d in (os.path.join(args.storage, experiment_name(e, a, args.steps)) for e in args.envs for a in args.algos) if glob.glob(os.path.join(d, "*", "result.json"))]
-    if dirs:
-        from rllib_depo.plotting import plot_results
+    for phase, spec in PHASES.items():
+        if any(r["phase"] == phase for r in rows):
+            parts += ["", f"## {phase}: {spec['steps']} env steps, seeds {list(spec['seeds'])}", "", table(rows, phase)]
+    text = "\n".join(parts) + "\n"
+    with open(os.path.join(args.storage, "tables.md"), "w") as f:
+        f.write(text)
+    return text
 
-        for env in args.envs:
-            env_dirs = [d for d in dirs if os.path.basename(d).startswith(env.lower() + "-")]
-            if env_dirs:
-                plot_results(env_dirs, os.path.join(args.storage, f"learning_{env.lower()}.png"), title=f"{env}-v5, {args.steps} env steps")
-    return out
+
+def plot(args) -> None:
+    from rllib_depo.plotting import plot_results
+
+    for phase, spec in PHASES.items():
+        for env in spec["envs"]:
+            dirs = [os.path.join(args.storage, phase, experiment_name(env, v)) for v in spec["variants"]]
+            dirs = [d for d in dirs if os.path.exists(os.path.join(d, "final.json"))]
+            if dirs and phase == "confirmation":
+                plot_results(dirs, os.path.join(DOCS, f"learning_{env.lower()}.png"),
+                             title=f"{env}-v5, {spec['steps']} env steps, seeds {list(spec['seeds'])}")
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--envs", nargs="+", default=["Hopper", "Walker2d"], help="tuned-example envs (default Hopper Walker2d)")
-    p.add_argument("--algos", nargs="+", default=["DEPO", "PPO", "IPPO"], help="algorithms (default DEPO PPO IPPO)")
-    p.add_argument("--num-seeds", type=int, default=3, help="seeds 0..N-1 (default 3)")
-    p.add_argument("--steps", type=int, default=500_000, help="env-step budget per run (default 500000)")
-    p.add_argument("--num-env-runners", type=int, default=1, help="env runners per run (default 1; the paper used 10)")
-    p.add_argument("--eval-every", type=int, default=10, help="evaluate every N iterations (default 10 = 100k steps)")
-    p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluated policy (default 5)")
-    p.add_argument("--checkpoint-freq", type=int, default=5, help="checkpoint every N iterations (default 5)")
-    p.add_argument("--final-episodes", type=int, default=10, help="episodes per policy in the final evaluation of each run's last checkpoint (default 10)")
-    p.add_argument("--num-cpus", type=int, default=None, help="CPUs for Ray (default: all)")
+    p.add_argument("--phase", choices=sorted(PHASES), default="screening")
+    p.add_argument("--workers", type=int, default=2, help="experiments run at once, one process each (default 2)")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--status", action="store_true", help="print which experiments are done and stop")
+    p.add_argument("--report", action="store_true", help="write docs/learning.json and the tables; train nothing")
+    p.add_argument("--plot", action="store_true", help="with --report: also draw docs/learning_{env}.png")
+    p.add_argument("--checkpoint-freq", type=int, default=25, help="checkpoint every N iterations (default 25)")
+    p.add_argument("--final-episodes", type=int, default=10, help="episodes per policy in the final scores (default 10)")
     p.add_argument("--storage", default=DEFAULT_STORAGE, help=f"results folder (default {DEFAULT_STORAGE})")
-    p.add_argument("--report-only", action="store_true", help="write the table and curves from existing results; train nothing")
     args = p.parse_args(argv)
-    for env in args.envs:
-        for algo in args.algos:
-            if not os.path.exists(os.path.join(ROOT, "tuned_examples", f"{env.lower()}-{algo.lower()}.yaml")):
-                p.error(f"no tuned example tuned_examples/{env.lower()}-{algo.lower()}.yaml (envs: Hopper Walker2d HalfCheetah Ant Humanoid; algos: DEPO PPO IPPO)")
-    if args.steps % 10000:
-        p.error(f"--steps {args.steps} must be a multiple of the 10000-step train batch")
-    if args.eval_every < 1 or (args.steps // 10000) % args.eval_every:
-        p.error(f"--eval-every {args.eval_every} must divide the {args.steps // 10000} iterations so the last evaluation is at the budget")
-
-    if not args.report_only:
-        import ray
-
-        from rllib_depo.experiments import run_experiment, unfinished
-
-        experiments = build_experiments(args)
-        ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
-        try:
-            for exp in experiments:
-                start = time.time()
-                grid = run_experiment(exp, storage_path=args.storage, checkpoint_freq=args.checkpoint_freq, resume=True)
-                print(f"{exp.name}: {time.time() - start:.0f} s", flush=True)
-                report(args)  # keep the table current while the sweep runs
-                if unfinished(grid, exp.stop) or grid.errors:
-                    # Ctrl-C (Tune stops its trials and returns) or failed trials: stop the
-                    # sweep here; the same command continues it.
-                    print(f"{exp.name}: trial(s) unfinished or failed; stopping the sweep. Run the same command to continue.", flush=True)
-                    return 1
-        finally:
-            ray.shutdown()
-    print(report(args))
+    if args.status:
+        print(status(args))
+        return 0
+    if args.report:
+        print(report(args))
+        if args.plot:
+            plot(args)
+        return 0
+    if args.worker:
+        return worker(args)
+    return run_workers(args)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from ray.rllib.algorithms.ppo import PPOConfig
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
 from rllib_depo.depo import DEPOConfig
+from rllib_depo.observation_filter import install_mean_std_filter
 
 # PPO settings copied from the DEPO config (PPO's own meaning of each is the same).
 _SHARED_TRAINING = (
@@ -33,8 +34,10 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
     The policy is one Gaussian with a state-independent log-std
     (``free_log_std=True``) and the same ``fcnet_hiddens`` / ``fcnet_activation``,
     i.e. one DEPO member; PPO's critic has its own network (``vf_share_layers``
-    False), like DEPO's. ``grad_clip`` clips PPO's whole module, as DEPO clips
-    each member.
+    False), like DEPO's. ``grad_clip`` clips PPO's whole module (actor and critic
+    together, as DEPO's ``grad_clip_scope="member"`` does per member). Evaluation is
+    deterministic unless ``evaluation_config`` says otherwise, and DEPO's
+    ``observation_filter="MeanStdFilter"`` becomes RLlib's `MeanStdFilter` connector.
     """
     model = depo_config.model_config
     ppo = PPOConfig()
@@ -58,14 +61,21 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
         )
     )
     ppo.debugging(seed=depo_config.seed)
-    # DEPO evaluates with one env copy per runner unless told otherwise (see
-    # DEPOConfig.get_evaluation_config_object); PPO gets the same.
+    # DEPO evaluates deterministically with one env copy per runner unless told
+    # otherwise (see DEPOConfig.get_evaluation_config_object); PPO gets the same.
     eval_overrides = dict(depo_config.evaluation_config or {}) if isinstance(depo_config.evaluation_config, dict) else {}
     eval_overrides.setdefault("num_envs_per_env_runner", 1)
+    eval_overrides.setdefault("explore", False)
     ppo.evaluation(
         evaluation_interval=depo_config.evaluation_interval,
         evaluation_duration=depo_config.evaluation_duration,
         evaluation_num_env_runners=depo_config.evaluation_num_env_runners,
         evaluation_config=eval_overrides,
     )
+    # The user's env-to-module pieces, and DEPO's observation filter the way RLlib's
+    # PPO can run it on the new stack (it ignores `observation_filter` there).
+    if depo_config._env_to_module_connector is not None:
+        ppo.env_runners(env_to_module_connector=depo_config._env_to_module_connector)
+    if depo_config.observation_filter == "MeanStdFilter":
+        install_mean_std_filter(ppo)
     return ppo

@@ -91,7 +91,9 @@ class CheckpointPolicy:
         self.algo_cls, config = load_checkpoint_config(self.path)
         self.is_depo = issubclass(self.algo_cls, DEPO)
         self.num_members = int(config.num_policies) if self.is_depo else 1
-        cfg = config.copy(copy_frozen=False)
+        # The evaluation config (its overrides applied, in_evaluation set): e.g. an
+        # observation filter that applies the checkpoint's statistics without updating them.
+        cfg = (config.get_evaluation_config_object() or config).copy(copy_frozen=False)
         env_config = dict(cfg.env_config or {})
         if render:
             env_config["render_mode"] = "rgb_array"

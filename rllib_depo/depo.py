@@ -28,7 +28,13 @@ from typing_extensions import Self
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.ppo.ppo import PPO, PPOConfig
-from ray.rllib.core import COMPONENT_LEARNER_GROUP, COMPONENT_RL_MODULE, DEFAULT_MODULE_ID
+from ray.rllib.core import (
+    COMPONENT_ENV_TO_MODULE_CONNECTOR,
+    COMPONENT_LEARNER_GROUP,
+    COMPONENT_MODULE_TO_ENV_CONNECTOR,
+    COMPONENT_RL_MODULE,
+    DEFAULT_MODULE_ID,
+)
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.env.env_context import EnvContext
 from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
@@ -61,6 +67,12 @@ MEAN_RATIO = "mean_ratio"
 DIVERSITY_REWARD_MEAN = "diversity_reward_mean"
 OBJECTIVE_SIMILARITY = "objective_similarity"
 KL_COEFF = "kl_coeff"
+# Diagnostics, measured once per iteration before the update on every row:
+# (1/K) sum_i ||mu_k(s) - mu_i(s)||^2 against the *current* members (how far apart
+# the ensemble is, unlike the diversity reward, which is against delayed targets),
+# and the fraction of member k's action-mean components outside the executed bounds.
+MEMBER_SPREAD = "member_spread"
+MEANS_OUT_OF_BOUNDS = "means_out_of_bounds"
 # Minibatch updates skipped this iteration because a gradient was not finite.
 SKIPPED_UPDATES = "num_skipped_updates"
 # The adapted beta of the "extra_loss" / "adaptive_bisector" fusions (Fig. 6 ablations).
@@ -74,6 +86,8 @@ LEARNER_METRICS = [
     KL,
     MEAN_RATIO,
     DIVERSITY_REWARD_MEAN,
+    MEMBER_SPREAD,
+    MEANS_OUT_OF_BOUNDS,
     OBJECTIVE_SIMILARITY,
 ]
 MEMBER_LEARNER_METRICS = LEARNER_METRICS + [KL_COEFF]
@@ -86,6 +100,11 @@ ENSEMBLE_EVAL = "ensemble"
 EVAL_AGGREGATIONS = (ENSEMBLE_EVAL, "median", "elite", "voting")
 AGGREGATIONS = ("average", "median", "elite", "voting")
 FUSIONS = ("bisector", "extra_loss", "adaptive_bisector")
+# What the KL term of the task loss measures (see `DEPOConfig.training`).
+KL_REFERENCES = ("behaviour", "own")
+# Which parameters one gradient-norm clip covers (see `DEPOConfig.training`).
+GRAD_CLIP_SCOPES = ("member", "network")
+OBSERVATION_FILTERS = ("NoFilter", "MeanStdFilter")
 
 
 def member_key(k: int, name: str) -> str:
@@ -142,6 +161,10 @@ class DEPOConfig(PPOConfig):
         self.use_bootstrap_masks = False
         self.bootstrap_mask_prob = 0.5
         self.use_value_replay = False
+        # Remedies for small budgets (docs/design.md, "Small budgets"); paper values.
+        self.kl_reference = "behaviour"
+        self.bounded_diversity = False
+        self.grad_clip_scope = "member"
         # PPO settings DEPO sets differently (Tables 6, 7).
         self.gamma = 0.99
         self.lambda_ = 1.0
@@ -206,15 +229,39 @@ class DEPOConfig(PPOConfig):
     def get_evaluation_config_object(self) -> Optional[AlgorithmConfig]:
         eval_config = super().get_evaluation_config_object()
         user = self.evaluation_config
-        if eval_config is not None and not (
-            isinstance(user, AlgorithmConfig) or (isinstance(user, dict) and "num_envs_per_env_runner" in user)
-        ):
+        if eval_config is None or isinstance(user, AlgorithmConfig):
+            return eval_config
+        user = user if isinstance(user, dict) else {}
+        if "num_envs_per_env_runner" not in user:
             # Episode-based evaluation keeps the first N episodes that finish: with
             # several env copies per runner short ones (early falls) finish first and
             # long ones are dropped. One copy per evaluation runner scores members
             # and aggregations without that bias (set it in evaluation_config to change).
             eval_config.num_envs_per_env_runner = 1
+        if "explore" not in user:
+            # Deterministic evaluation (means; Eq. 6 averages the means). Exploring,
+            # the Eq. 6 average of K samples has std sigma/sqrt(K) against each
+            # member's sigma, which alone would favour the ensemble.
+            eval_config.explore = False
         return eval_config
+
+    @override(AlgorithmConfig)
+    def build_env_to_module_connector(self, env=None, spaces=None, device=None):
+        """RLlib's pipeline, with RLlib's `MeanStdFilter` after the user's pieces when
+        ``observation_filter="MeanStdFilter"`` (which RLlib's new stack ignores).
+        Evaluation env runners apply the synced statistics without updating them."""
+        pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
+        if self.observation_filter == "MeanStdFilter":
+            from ray.rllib.connectors.env_to_module import AddObservationsFromEpisodesToBatch
+
+            from rllib_depo.observation_filter import mean_std_filter
+
+            piece = mean_std_filter(update_stats=not self.in_evaluation)
+            if self.add_default_connectors_to_env_to_module_pipeline:
+                pipeline.insert_before(AddObservationsFromEpisodesToBatch, piece)
+            else:
+                pipeline.append(piece)
+        return pipeline
 
     @override(AlgorithmConfig)
     def callbacks(self, *args, on_episode_end=NotProvided, **kwargs) -> Self:
@@ -248,6 +295,9 @@ class DEPOConfig(PPOConfig):
         use_bootstrap_masks: Optional[bool] = NotProvided,
         bootstrap_mask_prob: Optional[float] = NotProvided,
         use_value_replay: Optional[bool] = NotProvided,
+        kl_reference: Optional[str] = NotProvided,
+        bounded_diversity: Optional[bool] = NotProvided,
+        grad_clip_scope: Optional[str] = NotProvided,
         **kwargs,
     ) -> Self:
         """Sets DEPO's training settings (and, through ``**kwargs``, PPO's).
@@ -299,6 +349,24 @@ class DEPOConfig(PPOConfig):
             use_value_replay: "Value Replay" (Sec. 4.4): member k's task
                 advantages come from its own critic on every row (A_{pi_k})
                 instead of the behaviour member's (A_{pi_i}, Eq. 10).
+            kl_reference: What the KL penalty of member k's task loss measures.
+                "behaviour" (the paper): KL(pi_i || pi_k) on every shared row, i
+                the row's behaviour member, as the bound of Eqs. 11-14 has it. On
+                the shared batch that pulls every member toward the others.
+                "own": KL(pi_k_old || pi_k) on every row, pi_k_old being member k
+                before this iteration's update (computed once per iteration): a
+                trust region for each member's own step that does not pull members
+                together. Both adapt ``kl_coeff`` per member against ``kl_target``.
+            bounded_diversity: Measure Eq. 19 on action means clipped to the
+                bounds the env enforces ([-1, 1] under RLlib's
+                ``normalize_actions``, else the action space's bounds), so that
+                diversity out of bounds earns nothing, and average clipped means
+                in Eq. 6 (the actions members would execute). Paper: False.
+            grad_clip_scope: What one ``grad_clip`` global-norm clip covers.
+                "member" (the paper's single clip per member): member k's actor,
+                critic and DVN together, so a large critic gradient (raw MuJoCo
+                returns) shrinks the actor's step. "network": member k's actor,
+                critic and DVN are each clipped to ``grad_clip`` on their own.
             **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
                 differ from PPO's: ``kl_coeff`` 1.0 (adapted per member against
                 ``kl_target`` 0.01), ``grad_clip`` 10 (applied per member),
@@ -332,6 +400,9 @@ class DEPOConfig(PPOConfig):
             ("use_bootstrap_masks", use_bootstrap_masks),
             ("bootstrap_mask_prob", bootstrap_mask_prob),
             ("use_value_replay", use_value_replay),
+            ("kl_reference", kl_reference),
+            ("bounded_diversity", bounded_diversity),
+            ("grad_clip_scope", grad_clip_scope),
         ):
             if value is not NotProvided:
                 setattr(self, name, value)
@@ -343,6 +414,8 @@ class DEPOConfig(PPOConfig):
         return super()._model_config_auto_includes | {
             "num_policies": self.num_policies,
             "aggregation": self.aggregation,
+            "bounded_diversity": self.bounded_diversity,
+            "normalize_actions": self.normalize_actions,
             "fcnet_hiddens": [256, 256],
             "fcnet_activation": "relu",
         }
@@ -399,6 +472,26 @@ class DEPOConfig(PPOConfig):
             )
         if self.fusion not in FUSIONS:
             self._value_error(f"fusion={self.fusion!r} is unknown: use one of {FUSIONS}.")
+        if self.kl_reference not in KL_REFERENCES:
+            self._value_error(
+                f"kl_reference={self.kl_reference!r} is unknown: use 'behaviour' (the paper: "
+                "KL(pi_i || pi_k) to each row's behaviour member) or 'own' (KL(pi_k_old || pi_k), "
+                "each member's trust region to itself before this iteration's update)."
+            )
+        if self.grad_clip_scope not in GRAD_CLIP_SCOPES:
+            self._value_error(
+                f"grad_clip_scope={self.grad_clip_scope!r} is unknown: use 'member' (one clip over "
+                "a member's actor, critic and DVN, the paper's) or 'network' (each of them clipped "
+                "to grad_clip on its own)."
+            )
+        if not isinstance(self.bounded_diversity, (bool, np.bool_)):
+            self._value_error(f"bounded_diversity={self.bounded_diversity!r} must be True or False.")
+        if self.observation_filter not in OBSERVATION_FILTERS:
+            self._value_error(
+                f"observation_filter={self.observation_filter!r} is not supported: DEPO takes "
+                f"one of {OBSERVATION_FILTERS} (RLlib's MeanStdFilter connector), or add your own "
+                "env-to-module connector with `.env_runners(env_to_module_connector=...)`."
+            )
         if not self.use_diversity:
             for name, default in (("fusion", "bisector"), ("use_dvn", True), ("use_delayed_update", True)):
                 if getattr(self, name) != default:
@@ -663,6 +756,7 @@ class DEPO(PPO):
         ``env_runners`` repeats the configured aggregation's, so RLlib-style keys
         (``evaluation/env_runners/episode_return_mean``) keep working.
         """
+        self._sync_local_eval_connector_states()
         results: Dict[str, Any] = {}
         k = self.config.num_policies
         configured = ENSEMBLE_EVAL if self.config.aggregation == "average" else self.config.aggregation
@@ -684,6 +778,23 @@ class DEPO(PPO):
             self._set_eval_policy_mode(None)
         results[ENV_RUNNER_RESULTS] = results[configured]
         return results
+
+    def _sync_local_eval_connector_states(self) -> None:
+        """Gives a local evaluation env runner the training connector states.
+
+        RLlib 2.61 syncs connector states (e.g. `MeanStdFilter` statistics) to
+        remote evaluation env runners only: with ``evaluation_num_env_runners=0``
+        its sync returns early ("the local runner holds the reference state"),
+        which is true of a training group but not of the evaluation group's own
+        local runner, so it would evaluate with statistics of its own.
+        """
+        group = self.eval_env_runner_group
+        if group is None or group.num_remote_env_runners() > 0 or group.local_env_runner is None:
+            return
+        if self.env_runner is None:
+            return
+        components = [COMPONENT_ENV_TO_MODULE_CONNECTOR, COMPONENT_MODULE_TO_ENV_CONNECTOR]
+        group.local_env_runner.set_state(self.env_runner.get_state(components=components))
 
     def set_selected_members(self, member_returns) -> Dict[str, int]:
         """Chooses the "elite" (best) and "median" members from per-member returns.

@@ -9,7 +9,10 @@ members' episodes (the shared batch, Sec. 3.2), after
   ``A + v_i(s)``; standardised over the shared batch;
 - diversity rewards ``r_d^(k)(s)`` (Eq. 19) of every member k on every row,
   against the delayed-update targets (Eq. 21), or the current members when the
-  delayed update is off;
+  delayed update is off; with ``bounded_diversity`` on means clipped to the
+  executed action bounds;
+- with ``kl_reference="own"``, every member's action distribution on every row
+  before this iteration's update (pi_k_old of the KL trust region);
 - diversity advantages: GAE over ``r_d^(k)`` with member k's DVN values
   (Sec. 3.5), or the discounted diversity return without DVN; standardised per
   member.
@@ -40,6 +43,14 @@ DIV_ADVANTAGES = "depo_div_advantages"
 DIV_VALUE_TARGETS = "depo_div_value_targets"
 # (N, K) bool: row b is in member k's bootstrap subset ("w/ Mask" ablation).
 BOOTSTRAP_MASK = "depo_bootstrap_mask"
+# (N, K, A) action means and log-stds of every member before this iteration's
+# update, on every row: pi_k_old of ``kl_reference="own"``.
+OLD_MEANS = "depo_old_means"
+OLD_LOG_STD = "depo_old_log_std"
+# (N, K) diagnostics before the update: member k's spread against the current
+# members, and the fraction of its mean's components outside the executed bounds.
+MEMBER_SPREAD_COLUMN = "depo_member_spread"
+OUT_OF_BOUNDS_COLUMN = "depo_means_out_of_bounds"
 
 
 def _kinds(x: torch.Tensor) -> str:
@@ -116,6 +127,7 @@ class DEPOAdvantages(ConnectorV2):
         use_data_sharing: bool = True,
         use_value_replay: bool = False,
         bootstrap_mask_prob: float = 0.0,
+        kl_reference: str = "behaviour",
     ):
         super().__init__(input_observation_space, input_action_space)
         self.gamma = gamma
@@ -127,6 +139,7 @@ class DEPOAdvantages(ConnectorV2):
         self.use_data_sharing = use_data_sharing
         self.use_value_replay = use_value_replay
         self.bootstrap_mask_prob = bootstrap_mask_prob
+        self.kl_reference = kl_reference
 
     @override(ConnectorV2)
     def __call__(
@@ -196,13 +209,21 @@ class DEPOAdvantages(ConnectorV2):
         out[Postprocessing.ADVANTAGES] = adv
         if self.bootstrap_mask_prob > 0.0:
             out[BOOTSTRAP_MASK] = torch.rand(obs.shape[0], k, device=device) < self.bootstrap_mask_prob
+        means = module.actor_means(obs)  # (K, N, A)
+        out[MEMBER_SPREAD_COLUMN] = objectives.diversity_reward(means, means).transpose(0, 1)
+        outside = (means < module.action_low) | (means > module.action_high)
+        out[OUT_OF_BOUNDS_COLUMN] = outside.float().mean(dim=-1).transpose(0, 1)
+        if self.kl_reference == "own":
+            # pi_k_old on every row, fixed for this iteration's epochs.
+            out[OLD_MEANS] = means.transpose(0, 1).contiguous()
+            out[OLD_LOG_STD] = module.log_std.detach()[None].expand(obs.shape[0], -1, -1).contiguous()
         if not self.use_diversity:
             return out
 
-        # Diversity reward of every member on every row (Eq. 19, targets Eq. 21).
-        means = module.actor_means(obs)
+        # Diversity reward of every member on every row (Eq. 19, targets Eq. 21),
+        # on executed (clipped) means with bounded_diversity.
         targets = module.actor_means(obs, target=True) if self.use_delayed_update else means
-        div_rewards = objectives.diversity_reward(means, targets).transpose(0, 1)  # (N, K)
+        div_rewards = objectives.diversity_reward(module.executed(means), module.executed(targets)).transpose(0, 1)
         if self.use_dvn:
             div_values = module.dvn_values(obs).transpose(0, 1)  # (N, K)
             div_adv = objectives.gae(

@@ -48,6 +48,7 @@ class DEPOLearner(PPOLearner):
                     bootstrap_mask_prob=(
                         self.config.bootstrap_mask_prob if self.config.use_bootstrap_masks else 0.0
                     ),
+                    kl_reference=self.config.kl_reference if self.config.use_kl_loss else "behaviour",
                 )
             )
         # Adapted beta of the "extra_loss"/"adaptive_bisector" fusions, and each

@@ -460,8 +460,11 @@ def run_experiment(
     checkpoint_freq: int = 10,
     resume: bool = False,
     verbose: int = 0,
+    num_to_keep: Optional[int] = None,
 ):
-    """Run (or, with ``resume``, continue) one experiment with Tune; returns the ResultGrid."""
+    """Run (or, with ``resume``, continue) one experiment with Tune; returns the ResultGrid.
+
+    ``num_to_keep``: checkpoints kept per trial (the newest; default all)."""
     from ray import tune
 
     storage_path = resolve_storage_path(storage_path)
@@ -482,7 +485,9 @@ def run_experiment(
             stop=exp.stop,
             verbose=verbose,
             callbacks=[ProgressPrinter()],
-            checkpoint_config=tune.CheckpointConfig(checkpoint_frequency=checkpoint_freq, checkpoint_at_end=True),
+            checkpoint_config=tune.CheckpointConfig(
+                checkpoint_frequency=checkpoint_freq, checkpoint_at_end=True, num_to_keep=num_to_keep
+            ),
         ),
     )
     print(f"Running {exp.name} ({exp.run} on {exp.env}); results in {exp_dir}", flush=True)

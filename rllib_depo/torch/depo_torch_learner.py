@@ -37,11 +37,22 @@ from rllib_depo.depo import (
     KL,
     KL_COEFF,
     LEARNER_METRICS,
+    MEANS_OUT_OF_BOUNDS,
+    MEMBER_SPREAD,
     OBJECTIVE_SIMILARITY,
     SKIPPED_UPDATES,
     member_key,
 )
-from rllib_depo.depo_advantages import BOOTSTRAP_MASK, DIV_ADVANTAGES, DIV_REWARDS, DIV_VALUE_TARGETS
+from rllib_depo.depo_advantages import (
+    BOOTSTRAP_MASK,
+    DIV_ADVANTAGES,
+    DIV_REWARDS,
+    DIV_VALUE_TARGETS,
+    MEMBER_SPREAD_COLUMN,
+    OLD_LOG_STD,
+    OLD_MEANS,
+    OUT_OF_BOUNDS_COLUMN,
+)
 from rllib_depo.depo_learner import DEPOLearner
 from rllib_depo.torch.depo_torch_rl_module import DVN_VALUES, LOG_STD, MEANS, MEMBER_INDEX_COLUMN
 
@@ -98,11 +109,12 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
 
     @staticmethod
     def _param_groups(module, config):
+        """Member-stacked parameters: actor (mean net, log-std), critic, DVN (empty
+        without diversity or DVN)."""
         actor = list(module.actor.parameters()) + [module.log_std]
-        others = list(module.critic.parameters())
-        if config.use_diversity and config.use_dvn:
-            others += list(module.dvn.parameters())
-        return actor, others
+        critic = list(module.critic.parameters())
+        dvn = list(module.dvn.parameters()) if config.use_diversity and config.use_dvn else []
+        return actor, critic, dvn
 
     @override(TorchLearner)
     def _uncompiled_update(self, batch: Dict, **kwargs):
@@ -162,8 +174,14 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         # (B,) A_{pi_i} shared by all members, or (B, K) with value replay.
         advantages = advantages[None] if advantages.dim() == 1 else advantages.transpose(0, 1)
         task_surrogate = masked_mean(surrogate(ratio, advantages, config.clip_param))
-        behaviour_mean, behaviour_log_std = batch[Columns.ACTION_DIST_INPUTS].float().chunk(2, dim=-1)
-        kl = masked_mean(objectives.gaussian_kl(behaviour_mean[None], behaviour_log_std[None], means, log_std))
+        if OLD_MEANS in batch:
+            # kl_reference="own": KL(pi_k_old || pi_k), member k's trust region to itself.
+            ref_mean = batch[OLD_MEANS].float().transpose(0, 1)  # (K, B, A)
+            ref_log_std = batch[OLD_LOG_STD].float().transpose(0, 1)
+        else:
+            # The paper's KL(pi_i || pi_k) to each row's behaviour member (Eqs. 12-14).
+            ref_mean, ref_log_std = (x[None] for x in batch[Columns.ACTION_DIST_INPUTS].float().chunk(2, dim=-1))
+        kl = masked_mean(objectives.gaussian_kl(ref_mean, ref_log_std, means, log_std))
         entropy = objectives.gaussian_entropy(fwd_out[LOG_STD])
         entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
         task_loss = -task_surrogate
@@ -199,7 +217,11 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 total = total + dvn_loss
         self._depo_div_loss[module_id] = div_loss.sum() if config.use_diversity else None
 
-        stats = torch.stack([task_loss, div_loss, vf_loss, dvn_loss, kl, masked_mean(ratio), div_reward_mean])
+        spread = masked_mean(batch[MEMBER_SPREAD_COLUMN].float().transpose(0, 1))
+        out_of_bounds = masked_mean(batch[OUT_OF_BOUNDS_COLUMN].float().transpose(0, 1))
+        stats = torch.stack(
+            [task_loss, div_loss, vf_loss, dvn_loss, kl, masked_mean(ratio), div_reward_mean, spread, out_of_bounds]
+        )
         self._accumulate(module_id, stats.detach())
         # Members are independent: the gradient of the sum is each member's own.
         return total.sum()
@@ -227,7 +249,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             module = self.module[module_id].unwrapped()
             config = self.config.get_config_for_module(module_id)
             k = module.num_members
-            actor, others = self._param_groups(module, config)
+            actor, critic, dvn = self._param_groups(module, config)
+            others = critic + dvn
             div_loss = self._depo_div_loss.pop(module_id, None)
             # Two backward passes for all K members: g_d, then g_t (+ critic, DVN).
             div_grads = (
@@ -268,13 +291,23 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 similarity = torch.zeros(k, device=flat_t.device)
             self._depo_similarity[module_id] = self._depo_similarity.get(module_id, 0.0) + similarity.detach()
 
-            scale = None
+            # Per-network pieces of each member's gradient: (K, P_actor) fused actor,
+            # then critic and DVN (columns of flat_o in that order).
+            sizes = [sum(p[0].numel() for p in net) for net in (critic, dvn)]
+            pieces = [(fused, actor)] + [
+                (piece, net) for piece, net in zip(torch.split(flat_o, sizes, dim=1), (critic, dvn)) if net
+            ]
+            scales = [None] * len(pieces)
             if config.grad_clip is not None:
-                # Clip each member's whole gradient (fused actor, critic, DVN) to
-                # global norm grad_clip on its own.
-                member_norms = torch.sqrt(fused.pow(2).sum(dim=1) + norm_o.pow(2)).unsqueeze(1)
-                scale = torch.clamp(config.grad_clip / (member_norms + 1e-6), max=1.0)
-            for flat, group in ((fused, actor), (flat_o, others)):
+                if config.grad_clip_scope == "member":
+                    # The paper's: member k's whole gradient (fused actor, critic, DVN)
+                    # to global norm grad_clip.
+                    norm = torch.sqrt(fused.pow(2).sum(dim=1) + norm_o.pow(2))
+                    scales = [self._clip_factor(norm, config.grad_clip)] * len(pieces)
+                else:
+                    # "network": member k's actor, critic and DVN each on its own.
+                    scales = [self._clip_factor(piece.norm(dim=1), config.grad_clip) for piece, _ in pieces]
+            for (flat, group), scale in zip(pieces, scales):
                 offset = 0
                 for p in group:
                     n = p[0].numel()
@@ -284,6 +317,11 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                     grads[self.get_param_ref(p)] = g.reshape(p.shape).contiguous()
                     offset += n
         return grads
+
+    @staticmethod
+    def _clip_factor(norm: torch.Tensor, max_norm: float) -> torch.Tensor:
+        """``(K,)`` norms to ``(K, 1)`` factors ``min(1, max_norm / norm)``."""
+        return torch.clamp(max_norm / (norm + 1e-6), max=1.0).unsqueeze(1)
 
     def _is_distributed(self) -> bool:
         return self.config.num_learners > 1 and torch.distributed.is_available() and torch.distributed.is_initialized()
@@ -384,6 +422,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             if config.use_diversity:
                 for name in (DIVERSITY_REWARD_MEAN, OBJECTIVE_SIMILARITY):  # Figs. 5, 7
                     logged[name] = float(values[LEARNER_METRICS.index(name)].mean())
+            for name in (MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS):
+                logged[name] = float(values[LEARNER_METRICS.index(name)].mean())
             logged[SKIPPED_UPDATES] = self._depo_skipped_updates.pop(module_id, 0)
             if config.use_diversity and config.fusion != "bisector":
                 beta = self.adapt_fusion_beta(module_id, values[LEARNER_METRICS.index(DIVERSITY_REWARD_MEAN)])

@@ -67,6 +67,21 @@ def check_spaces(observation_space: gym.Space, action_space: gym.Space) -> None:
         )
 
 
+def action_bounds(action_space: gym.spaces.Box, normalize_actions: bool):
+    """``(low, high)`` arrays of the actions an env executes, in the module's action space.
+
+    RLlib's ``normalize_actions`` (its default) maps module actions in [-1, 1] onto a
+    bounded box and clips there, so the module's executed range is [-1, 1]; otherwise
+    the module acts in the env's own units and the box bounds apply (+-inf where the
+    box is unbounded: nothing is clipped).
+    """
+    low = np.asarray(action_space.low, dtype=np.float64)
+    high = np.asarray(action_space.high, dtype=np.float64)
+    if normalize_actions and np.all(np.isfinite(low)) and np.all(np.isfinite(high)):
+        return -np.ones_like(low), np.ones_like(high)
+    return low, high
+
+
 class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
     """K heterogeneous Gaussian policies with their own critics and DVNs.
 
@@ -103,6 +118,14 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         # (-1: not evaluated yet). Buffers: synced to env runners, checkpointed.
         self.register_buffer("elite_member", torch.tensor(-1, dtype=torch.long))
         self.register_buffer("median_member", torch.tensor(-1, dtype=torch.long))
+        # Bounds of the actions the env executes, in the module's action space:
+        # [-1, 1] under RLlib's normalize_actions (actions are unsquashed and clipped
+        # to the env's box), else the box itself. With ``bounded_diversity`` Eq. 19
+        # and Eq. 6 use means clipped to them. Not part of the state (derived).
+        self.bounded_diversity = bool(cfg.get("bounded_diversity", False))
+        low, high = action_bounds(self.action_space, bool(cfg.get("normalize_actions", True)))
+        self.register_buffer("action_low", torch.as_tensor(low, dtype=torch.float32), persistent=False)
+        self.register_buffer("action_high", torch.as_tensor(high, dtype=torch.float32), persistent=False)
         self.aggregation = cfg.get("aggregation", "average")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation={self.aggregation!r} is not one of {AGGREGATIONS}.")
@@ -141,6 +164,13 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         net = self.target_actor if target else self.actor
         return net(obs.float())
 
+    def executed(self, means: torch.Tensor) -> torch.Tensor:
+        """Means as the env would execute them: clipped to the action bounds with
+        ``bounded_diversity`` (Eq. 19 and Eq. 6 then measure executed actions), else as is."""
+        if not self.bounded_diversity:
+            return means
+        return torch.maximum(torch.minimum(means, self.action_high), self.action_low)
+
     def critic_values(self, obs: torch.Tensor) -> torch.Tensor:
         """``(B, D)`` or ``(K, B, D)`` to ``(K, B)`` values of all K critics."""
         return self.critic(obs.float()).squeeze(-1)
@@ -157,7 +187,7 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
             cache[key] = torch.arange(b, device=device) % self.num_members
         return cache[key]
 
-    def _act(self, obs: torch.Tensor, mode) -> Dict[str, torch.Tensor]:
+    def _act(self, obs: torch.Tensor, mode, explore: bool = False) -> Dict[str, torch.Tensor]:
         obs = obs.float()
         b = obs.shape[0]
         k = self.num_members
@@ -172,7 +202,7 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
             log_std = self.log_std[member]
         elif mode in ("median", "elite"):
             chosen = int((self.elite_member if mode == "elite" else self.median_member).item())
-            return self._act(obs, chosen if chosen >= 0 else ENSEMBLE)
+            return self._act(obs, chosen if chosen >= 0 else ENSEMBLE, explore)
         elif mode == "voting":
             # Table 3's Voting: the member with the highest v_i(s) acts at s.
             member = self.critic_values(obs).argmax(dim=0)
@@ -180,11 +210,22 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
             mean = self.actor(obs)[member, rows]
             log_std = self.log_std[member]
         elif mode in (ENSEMBLE, "average"):
-            # Eq. 6: average of K independent Gaussian samples.
-            mean = objectives.ensemble_average(self.actor(obs))
+            # Eq. 6: average of K independent Gaussian samples (of the means when
+            # deterministic), itself Gaussian with variance sum_k sigma_k^2 / K^2.
+            means = self.actor(obs)
+            mean = objectives.ensemble_average(self.executed(means))
             var = torch.exp(2.0 * self.log_std).sum(dim=0) / (k * k)
             log_std = (0.5 * torch.log(var)).expand_as(mean)
             member = torch.full((b,), -1, dtype=torch.long, device=obs.device)
+            if explore and self.bounded_diversity:
+                # Eq. 6 over executed actions: each member's sample clipped, then
+                # averaged (no longer Gaussian, so the action is returned directly).
+                samples = means + torch.exp(self.log_std)[:, None, :] * torch.randn_like(means)
+                return {
+                    Columns.ACTIONS: objectives.ensemble_average(self.executed(samples)),
+                    Columns.ACTION_DIST_INPUTS: torch.cat([mean, log_std], dim=-1),
+                    MEMBER_INDEX_COLUMN: member,
+                }
         else:
             mean = self.actor(obs)[mode]
             log_std = self.log_std[mode].expand_as(mean)
@@ -197,7 +238,7 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
     @override(TorchRLModule)
     def _forward_exploration(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
         with torch.no_grad():
-            return self._act(batch[Columns.OBS], self.policy_mode)
+            return self._act(batch[Columns.OBS], self.policy_mode, explore=True)
 
     @override(TorchRLModule)
     def _forward_inference(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
