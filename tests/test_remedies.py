@@ -1,0 +1,335 @@
+"""The small-budget remedies (kl_reference, bounded_diversity, grad_clip_scope,
+observation_filter) and deterministic evaluation, each against an independent
+reference: numpy forwards of the members' weight slices, numpy KLs, norms and
+clips recomputed from unclipped gradients.
+"""
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from conftest import numpy_member_forward, small_depo_config
+
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.columns import Columns
+from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+from rllib_depo import DEPOConfig, IPPOConfig, ppo_config_like
+from rllib_depo.depo import KL, LEARNER_METRICS, MEANS_OUT_OF_BOUNDS, MEMBER_SPREAD
+from rllib_depo.depo_advantages import (
+    DIV_REWARDS,
+    MEMBER_SPREAD_COLUMN,
+    OLD_LOG_STD,
+    OLD_MEANS,
+    OUT_OF_BOUNDS_COLUMN,
+)
+from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN, action_bounds
+
+ENV = "Hopper-v5"
+K = 3
+
+
+def build(batch=300, **training):
+    cfg = small_depo_config(env=ENV, k=K, batch=batch, **training)
+    learner = cfg.build_learner(env=gym.make(ENV))
+    runner = SingleAgentEnvRunner(config=cfg)
+    runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
+    return cfg, learner, runner, runner.sample(num_timesteps=batch)
+
+
+def module_of(learner):
+    return learner.module[DEFAULT_MODULE_ID].unwrapped()
+
+
+def connector_batch(learner, episodes):
+    out = learner._learner_connector(
+        rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
+    )[DEFAULT_MODULE_ID]
+    return {k: torch.as_tensor(v) for k, v in out.items()}
+
+
+def all_means(module, obs):
+    """(K, B, A) numpy action means of every member."""
+    return np.stack([numpy_member_forward(module.actor, k, obs) for k in range(K)])
+
+
+def numpy_kl(mu_p, ls_p, mu_q, ls_q):
+    """KL(p || q) of diagonal Gaussians, summed over the last axis."""
+    vp, vq = np.exp(2 * ls_p), np.exp(2 * ls_q)
+    return (ls_q - ls_p + (vp + (mu_p - mu_q) ** 2) / (2 * vq) - 0.5).sum(-1)
+
+
+def loss_stats(learner, batch):
+    """Per-member statistics (num metrics without similarity, K) of one loss call."""
+    module = module_of(learner)
+    config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
+    learner._depo_metric_sums.clear()
+    learner._depo_num_minibatches.clear()
+    fwd = module.forward_train(batch)
+    learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    learner._depo_div_loss.clear()
+    return learner._depo_metric_sums[DEFAULT_MODULE_ID].numpy()
+
+
+def perturb_actor(module, scale=0.05, seed=1):
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in list(module.actor.parameters()) + [module.log_std]:
+            p.add_(scale * torch.randn(p.shape, generator=gen))
+
+
+# ---- deterministic evaluation ----------------------------------------------------
+
+
+@pytest.mark.parametrize("config_cls", [DEPOConfig, IPPOConfig])
+def test_evaluation_is_deterministic_unless_asked_otherwise(config_cls):
+    config = config_cls().environment(ENV).evaluation(evaluation_interval=1)
+    assert config.get_evaluation_config_object().explore is False
+    assert ppo_config_like(config).get_evaluation_config_object().explore is False
+    exploring = config_cls().environment(ENV).evaluation(evaluation_interval=1, evaluation_config={"explore": True})
+    assert exploring.get_evaluation_config_object().explore is True
+    assert ppo_config_like(exploring).get_evaluation_config_object().explore is True
+    # Training still explores: members sample their own actions.
+    assert config.explore is True
+
+
+# ---- kl_reference ----------------------------------------------------------------
+
+
+def test_kl_to_behaviour_and_to_own_old_policy_match_numpy():
+    _, behaviour_learner, _, episodes = build(kl_reference="behaviour")
+    _, own_learner, _, _ = build(kl_reference="own")
+    own_learner.module.set_state(behaviour_learner.module.get_state())
+    own_batch = connector_batch(own_learner, episodes)
+    behaviour_batch = connector_batch(behaviour_learner, episodes)
+    assert OLD_MEANS not in behaviour_batch
+    module = module_of(own_learner)
+    obs = own_batch[Columns.OBS].double().numpy()
+    old_mu = all_means(module, obs)  # (K, B, A), before the update
+    old_ls = module.log_std.detach().double().numpy()
+    np.testing.assert_allclose(own_batch[OLD_MEANS].numpy().transpose(1, 0, 2), old_mu, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(own_batch[OLD_LOG_STD].numpy()[0], old_ls, rtol=0, atol=0)
+
+    # Before any step the own-policy KL is 0; after a step both KLs follow numpy.
+    kl_row = LEARNER_METRICS.index(KL)
+    assert np.abs(loss_stats(own_learner, own_batch)[kl_row]).max() < 1e-6
+    for learner in (own_learner, behaviour_learner):
+        perturb_actor(module_of(learner))
+    new_mu = all_means(module, obs)
+    new_ls = module.log_std.detach().double().numpy()
+    valid = own_batch[Columns.LOSS_MASK].numpy().astype(bool)
+    own_ref = numpy_kl(old_mu, old_ls[:, None], new_mu, new_ls[:, None])[:, valid].mean(1)
+    dist = behaviour_batch[Columns.ACTION_DIST_INPUTS].double().numpy()
+    b_mu, b_ls = dist[:, :3], dist[:, 3:]
+    behaviour_ref = numpy_kl(b_mu[None], b_ls[None], new_mu, new_ls[:, None])[:, valid].mean(1)
+    np.testing.assert_allclose(loss_stats(own_learner, own_batch)[kl_row], own_ref, rtol=1e-4)
+    np.testing.assert_allclose(loss_stats(behaviour_learner, behaviour_batch)[kl_row], behaviour_ref, rtol=1e-4)
+    # On other members' rows the two measure different things.
+    assert np.abs(own_ref - behaviour_ref).min() > 1e-3
+
+
+@pytest.mark.parametrize("reference", ["own", "behaviour"])
+def test_kl_gradient_pulls_each_member_toward_its_reference(reference):
+    """With zero advantages and no diversity only the KL term moves the means:
+    dLoss/dmu_k(s) = c_k (mu_k(s) - mu_ref(s)) / sigma_k^2 / n (numpy), the reference
+    being member k's old mean ("own") or the row's behaviour mean ("behaviour")."""
+    _, learner, _, episodes = build(kl_reference=reference, use_diversity=False, kl_coeff=0.7)
+    batch = connector_batch(learner, episodes)
+    batch["advantages"] = torch.zeros_like(batch["advantages"])
+    module = module_of(learner)
+    perturb_actor(module, scale=0.2)
+    config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
+    fwd = module.forward_train(batch)
+    loss = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    (g,) = torch.autograd.grad(loss, fwd["depo_means"])  # (K, B, A)
+    mu = fwd["depo_means"].detach().double().numpy()
+    if reference == "own":
+        ref = batch[OLD_MEANS].double().numpy().transpose(1, 0, 2)
+    else:
+        ref = batch[Columns.ACTION_DIST_INPUTS].double().numpy()[None, :, :3]
+    valid = batch[Columns.LOSS_MASK].double().numpy()
+    var = np.exp(2 * module.log_std.detach().double().numpy())[:, None, :]
+    expected = 0.7 * (mu - ref) / var * valid[None, :, None] / valid.sum()
+    np.testing.assert_allclose(g.double().numpy(), expected, rtol=1e-4, atol=1e-9)
+
+
+# ---- bounded_diversity ----------------------------------------------------------
+
+
+def test_action_bounds_follow_rllibs_action_normalisation():
+    box = gym.spaces.Box(low=np.array([-2.0, 0.0]), high=np.array([2.0, 5.0]))
+    np.testing.assert_array_equal(action_bounds(box, True)[0], [-1.0, -1.0])
+    np.testing.assert_array_equal(action_bounds(box, True)[1], [1.0, 1.0])
+    np.testing.assert_array_equal(action_bounds(box, False)[0], [-2.0, 0.0])
+    np.testing.assert_array_equal(action_bounds(box, False)[1], [2.0, 5.0])
+    unbounded = gym.spaces.Box(low=-np.inf, high=np.inf, shape=(2,))
+    assert np.all(np.isinf(action_bounds(unbounded, True)[1]))
+
+
+def _scale_actor_output(module, factor):
+    with torch.no_grad():
+        last = [m for m in module.actor.net if hasattr(m, "weight")][-1]
+        last.weight.mul_(factor)
+        last.bias.mul_(factor)
+
+
+@pytest.mark.parametrize("bounded", [True, False])
+def test_diversity_reward_and_eq6_average_use_executed_actions_when_bounded(bounded):
+    _, learner, _, episodes = build(bounded_diversity=bounded, tau=0.5)
+    module = module_of(learner)
+    _scale_actor_output(module, 40.0)  # means far outside [-1, 1]
+    batch = connector_batch(learner, episodes)
+    obs = batch[Columns.OBS].double().numpy()
+    mu = all_means(module, obs)
+    mu_t = np.stack([numpy_member_forward(module.target_actor, k, obs) for k in range(K)])
+    assert (np.abs(mu) > 1).mean() > 0.2
+    clip = (lambda x: np.clip(x, -1, 1)) if bounded else (lambda x: x)
+    ref = (np.square(clip(mu)[:, None] - clip(mu_t)[None]).sum(-1)).mean(1)  # (K, B)
+    np.testing.assert_allclose(batch[DIV_REWARDS].double().numpy().T, ref, rtol=1e-4, atol=1e-5)
+    # The diagnostics: spread among current members, fraction out of bounds.
+    spread = np.square(mu[:, None] - mu[None]).sum(-1).mean(1)
+    np.testing.assert_allclose(batch[MEMBER_SPREAD_COLUMN].double().numpy().T, spread, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(batch[OUT_OF_BOUNDS_COLUMN].double().numpy().T, (np.abs(mu) > 1).mean(-1), atol=1e-6)
+    # Eq. 6, deterministic: the average of the (executed) member means.
+    module.set_policy_mode("ensemble")
+    out = module.forward_inference({Columns.OBS: batch[Columns.OBS][:50]})
+    mean = out[Columns.ACTION_DIST_INPUTS][:, :3].double().numpy()
+    np.testing.assert_allclose(mean, clip(mu[:, :50]).mean(0), rtol=1e-5, atol=1e-5)
+
+
+def test_exploring_bounded_ensemble_averages_clipped_member_samples():
+    _, learner, _, episodes = build(bounded_diversity=True)
+    module = module_of(learner)
+    _scale_actor_output(module, 40.0)
+    obs = connector_batch(learner, episodes)[Columns.OBS][:50]
+    module.set_policy_mode("ensemble")
+    with torch.no_grad():
+        module.log_std.fill_(-20.0)  # samples == means: the deterministic value
+    out = module.forward_exploration({Columns.OBS: obs})
+    ref = np.clip(all_means(module, obs.double().numpy()), -1, 1).mean(0)
+    np.testing.assert_allclose(out[Columns.ACTIONS].double().numpy(), ref, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        module.log_std.fill_(1.0)
+    acts = module.forward_exploration({Columns.OBS: obs})[Columns.ACTIONS]
+    assert acts.abs().max() <= 1.0 and not torch.allclose(acts, torch.as_tensor(ref, dtype=acts.dtype))
+
+
+# ---- grad_clip_scope -----------------------------------------------------------
+
+
+def _gradients(scope, grad_clip, episodes=None):
+    cfg, learner, _, sampled = build(grad_clip=grad_clip, grad_clip_scope=scope)
+    episodes = episodes or sampled
+    batch = connector_batch(learner, episodes)
+    module = module_of(learner)
+    config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
+    fwd = module.forward_train(batch)
+    loss = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    grads = learner.compute_gradients({DEFAULT_MODULE_ID: loss})
+    nets = {
+        "actor": list(module.actor.parameters()) + [module.log_std],
+        "critic": list(module.critic.parameters()),
+        "dvn": list(module.dvn.parameters()),
+    }
+    flat = {n: torch.cat([grads[learner.get_param_ref(p)].reshape(K, -1) for p in ps], 1).double().numpy() for n, ps in nets.items()}
+    return flat, episodes
+
+
+@pytest.mark.parametrize("scope", ["member", "network"])
+def test_gradient_clipping_scope_against_norms_of_the_unclipped_gradients(scope):
+    raw, episodes = _gradients(scope, None)
+    norms = {n: np.linalg.norm(g, axis=1) for n, g in raw.items()}
+    clip = 0.5 * min(v.min() for v in norms.values())  # every piece of every member is clipped
+    clipped, _ = _gradients(scope, clip, episodes)
+    member_norm = np.sqrt(sum(v ** 2 for v in norms.values()))
+    for name, g in raw.items():
+        factor = clip / (member_norm if scope == "member" else norms[name])
+        np.testing.assert_allclose(clipped[name], g * factor[:, None], rtol=1e-4, atol=1e-9)
+    if scope == "network":
+        for name in raw:
+            np.testing.assert_allclose(np.linalg.norm(clipped[name], axis=1), clip, rtol=1e-4)
+
+
+# ---- observation_filter ----------------------------------------------------------
+
+
+def _filter_pieces(config):
+    from ray.rllib.connectors.env_to_module import MeanStdFilter
+
+    env = gym.vector.SyncVectorEnv([lambda: gym.make(ENV)])
+    pipe = config.build_env_to_module_connector(env=env)
+    return [(type(c).__name__, c._update_stats) for c in pipe.connectors if isinstance(c, MeanStdFilter)]
+
+
+def test_mean_std_filter_updates_in_training_and_is_frozen_in_evaluation():
+    depo = DEPOConfig().environment(ENV).env_runners(observation_filter="MeanStdFilter")
+    assert _filter_pieces(depo) == [("MeanStdFilter", True)]
+    assert _filter_pieces(depo.get_evaluation_config_object()) == [("MeanStdFilter", False)]
+    ppo = ppo_config_like(depo)
+    assert _filter_pieces(ppo) == [("MeanStdFilter", True)]
+    assert _filter_pieces(ppo.get_evaluation_config_object()) == [("MeanStdFilter", False)]
+    assert _filter_pieces(DEPOConfig().environment(ENV)) == []
+    assert _filter_pieces(ppo_config_like(DEPOConfig().environment(ENV))) == []
+
+
+def _filter_count(env_runner):
+    (piece,) = [c for c in env_runner._env_to_module.connectors if type(c).__name__ == "MeanStdFilter"]
+    return int(piece.get_state()[None]["running_stats"][0]["num_pushes"])
+
+
+def test_local_evaluation_runner_gets_the_training_filter_statistics(ray_session, tmp_path):
+    """RLlib 2.61 syncs connector states to remote evaluation runners only; DEPO's
+    evaluation copies them to a local one, and evaluating does not change them."""
+    from rllib_depo.checkpoint_eval import CheckpointPolicy
+
+    config = (
+        small_depo_config(env=ENV, k=K, batch=300)
+        .env_runners(observation_filter="MeanStdFilter")
+        .evaluation(evaluation_interval=1, evaluation_duration=1, evaluation_num_env_runners=0)
+    )
+    algo = config.build_algo()
+    try:
+        algo.train()
+        trained = _filter_count(algo.env_runner)
+        assert trained >= 300
+        assert _filter_count(algo.eval_env_runner) == trained
+        path = algo.save_to_path(str(tmp_path / "ckpt"))
+    finally:
+        algo.stop()
+    policy = CheckpointPolicy(path)
+    try:
+        assert _filter_count(policy.runner) == trained
+        policy.run(1, member=0)
+        assert _filter_count(policy.runner) == trained  # evaluating does not update it
+    finally:
+        policy.close()
+
+
+# ---- bad input -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "setting, match",
+    [
+        ({"kl_reference": "behavior"}, "kl_reference='behavior' is unknown"),
+        ({"grad_clip_scope": "actor"}, "grad_clip_scope='actor' is unknown"),
+        ({"bounded_diversity": "yes"}, "bounded_diversity='yes' must be True or False"),
+    ],
+)
+def test_bad_remedy_settings_are_refused_with_the_fix(setting, match):
+    with pytest.raises(ValueError, match=match):
+        DEPOConfig().environment(ENV).training(**setting).validate()
+
+
+def test_unknown_observation_filter_is_refused():
+    with pytest.raises(ValueError, match="observation_filter='Whiten' is not supported"):
+        DEPOConfig().environment(ENV).env_runners(observation_filter="Whiten").validate()
+
+
+def test_diagnostics_are_logged_for_every_member():
+    _, learner, _, episodes = build(use_diversity=False)
+    results = learner.update(episodes=copy.deepcopy(episodes), num_epochs=1, minibatch_size=300)[DEFAULT_MODULE_ID]
+    for name in (MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS):
+        assert name in results and f"member_0/{name}" in results
+    assert float(results[MEMBER_SPREAD].peek()) > 0.0
