@@ -99,12 +99,16 @@ NUM_ENV_STEPS_SAMPLED_MEMBER = "num_env_steps_sampled"
 ENSEMBLE_EVAL = "ensemble"
 EVAL_AGGREGATIONS = (ENSEMBLE_EVAL, "median", "elite", "voting")
 AGGREGATIONS = ("average", "median", "elite", "voting")
+# What `DEPO.evaluate` may score: every member ("members") and the aggregations.
+EVALUATION_POLICIES = ("members",) + EVAL_AGGREGATIONS
+DEFAULT_EVALUATION_POLICIES = ("members", ENSEMBLE_EVAL)
 FUSIONS = ("bisector", "extra_loss", "adaptive_bisector")
 # What the KL term of the task loss measures (see `DEPOConfig.training`).
 KL_REFERENCES = ("behaviour", "own")
 # Which parameters one gradient-norm clip covers (see `DEPOConfig.training`).
 GRAD_CLIP_SCOPES = ("member", "network")
 OBSERVATION_FILTERS = ("NoFilter", "MeanStdFilter")
+LEARNER_PRECISIONS = ("fp32", "bf16")
 
 
 def member_key(k: int, name: str) -> str:
@@ -165,6 +169,10 @@ class DEPOConfig(PPOConfig):
         self.kl_reference = "behaviour"
         self.bounded_diversity = False
         self.grad_clip_scope = "member"
+        # Learner arithmetic (`.learners(learner_precision=...)`).
+        self.learner_precision = "fp32"
+        # What an evaluation scores (`.evaluation(evaluation_policies=...)`).
+        self.evaluation_policies = DEFAULT_EVALUATION_POLICIES
         # PPO settings DEPO sets differently (Tables 6, 7).
         self.gamma = 0.99
         self.lambda_ = 1.0
@@ -210,6 +218,55 @@ class DEPOConfig(PPOConfig):
         if num_envs_per_env_runner is not NotProvided:
             self._num_envs_set_by_user = True
         return super().env_runners(*args, num_envs_per_env_runner=num_envs_per_env_runner, **kwargs)
+
+    @override(AlgorithmConfig)
+    def learners(self, *args, learner_precision: Optional[str] = NotProvided, **kwargs) -> Self:
+        """RLlib's learner settings plus DEPO's ``learner_precision``.
+
+        Args:
+            learner_precision: "fp32" (default) or "bf16": the ensemble networks'
+                forward and backward passes in the learner run under
+                ``torch.autocast(dtype=torch.bfloat16)`` (CPU with AVX512-BF16/AMX,
+                or a CUDA GPU with bf16 support); log-probs, ratios, losses,
+                Eq. 20 fusion, clipping, Polyak averaging (Eq. 21) and Adam stay in
+                fp32 on fp32 weights. Env runners and the learner connector
+                (advantages, diversity rewards) always compute in fp32.
+            *args, **kwargs: `AlgorithmConfig.learners`.
+        """
+        super().learners(*args, **kwargs)
+        if learner_precision is not NotProvided:
+            self.learner_precision = learner_precision
+        return self
+
+    @override(AlgorithmConfig)
+    def evaluation(self, *args, evaluation_policies=NotProvided, **kwargs) -> Self:
+        """RLlib's evaluation settings plus DEPO's ``evaluation_policies``.
+
+        Args:
+            evaluation_policies: What each evaluation scores, each with
+                ``evaluation_duration`` episodes: any of "members" (every member on
+                its own; needed to choose the elite and median members of Table 3),
+                "ensemble" (Eq. 6), "median", "elite", "voting". Default
+                ("members", "ensemble"): K + 1 policies, i.e. (K + 1) x
+                ``evaluation_duration`` episodes per evaluation (6 x 10 = 60 at
+                K=5 and RLlib's default duration), against K + 4 for all. The
+                configured ``aggregation`` (the deployed policy) is always scored, last,
+                so that RLlib's ``evaluation/env_runners`` keys report it.
+            *args, **kwargs: `AlgorithmConfig.evaluation`.
+        """
+        super().evaluation(*args, **kwargs)
+        if evaluation_policies is not NotProvided:
+            self.evaluation_policies = (
+                (evaluation_policies,) if isinstance(evaluation_policies, str) else tuple(evaluation_policies)
+            )
+        return self
+
+    def evaluated_policies(self):
+        """(score the members?, aggregations to score in order, configured one last)."""
+        configured = ENSEMBLE_EVAL if self.aggregation == "average" else self.aggregation
+        chosen = set(self.evaluation_policies)
+        aggregations = [a for a in EVAL_AGGREGATIONS if a in chosen and a != configured] + [configured]
+        return "members" in chosen, aggregations
 
     @override(AlgorithmConfig)
     def update_from_dict(self, config_dict: Dict[str, Any]) -> Self:
@@ -486,6 +543,25 @@ class DEPOConfig(PPOConfig):
             )
         if not isinstance(self.bounded_diversity, (bool, np.bool_)):
             self._value_error(f"bounded_diversity={self.bounded_diversity!r} must be True or False.")
+        policies = self.evaluation_policies
+        unknown = [p for p in (policies if isinstance(policies, (list, tuple)) else [policies]) if p not in EVALUATION_POLICIES]
+        if not isinstance(policies, (list, tuple)) or unknown:
+            self._value_error(
+                f"evaluation_policies={policies!r}: {unknown or policies!r} not known; give a list of "
+                f"{EVALUATION_POLICIES} (default {list(DEFAULT_EVALUATION_POLICIES)})."
+            )
+        needs_members = {"elite", "median"} & (set(policies) | {self.aggregation})
+        if needs_members and "members" not in policies:
+            self._value_error(
+                f"evaluation_policies={list(policies)!r} scores or deploys {sorted(needs_members)} but not "
+                "'members': the elite and median members are chosen by the members' evaluation "
+                "returns (Table 3). Add 'members'."
+            )
+        if self.learner_precision not in LEARNER_PRECISIONS:
+            self._value_error(
+                f"learner_precision={self.learner_precision!r} is unknown: use 'fp32' or 'bf16' "
+                "(`.learners(learner_precision='bf16')`: bf16 autocast for the learner's networks)."
+            )
         if self.observation_filter not in OBSERVATION_FILTERS:
             self._value_error(
                 f"observation_filter={self.observation_filter!r} is not supported: DEPO takes "
@@ -540,8 +616,8 @@ class DEPOConfig(PPOConfig):
             )
         if self.evaluation_parallel_to_training:
             self._value_error(
-                "evaluation_parallel_to_training=True: DEPO evaluates K members and 4 "
-                "aggregations one after another, which must all see the same weights. Set it "
+                "evaluation_parallel_to_training=True: DEPO evaluates its members and aggregations "
+                "one after another, which must all see the same weights. Set it "
                 "to False."
             )
         if self.grad_clip is not None and not self.grad_clip > 0:
@@ -746,12 +822,14 @@ class DEPO(PPO):
 
     @override(Algorithm)
     def evaluate(self, parallel_train_future=None) -> Dict:
-        """Evaluates every member, then every aggregation, under ``evaluation_config``.
+        """Evaluates the members, then the aggregations, under ``evaluation_config``.
 
-        Members go first; their returns choose the "elite" (best) and "median"
-        members (Table 3), which the module keeps (checkpointed). Returns
-        ``{"member_0": {...}, ..., "ensemble": {...}, "median": {...},
-        "elite": {...}, "voting": {...}, "env_runners": {...}}``, each holding
+        What is scored is ``evaluation_policies`` (default: every member and the
+        Eq. 6 ensemble), the configured aggregation always, last. Members go first;
+        their returns choose the "elite" (best) and "median" members (Table 3),
+        which the module keeps (checkpointed). Returns ``{"member_0": {...}, ...,
+        "ensemble": {...}, ["median", "elite", "voting": {...}], "env_runners":
+        {...}}``, each holding
         RLlib's env-runner metrics of that policy (``episode_return_mean``, ...);
         ``env_runners`` repeats the configured aggregation's, so RLlib-style keys
         (``evaluation/env_runners/episode_return_mean``) keep working.
@@ -759,13 +837,13 @@ class DEPO(PPO):
         self._sync_local_eval_connector_states()
         results: Dict[str, Any] = {}
         k = self.config.num_policies
-        configured = ENSEMBLE_EVAL if self.config.aggregation == "average" else self.config.aggregation
         # The configured aggregation goes last, so that only its episodes stay in
         # RLlib's evaluation metrics (read by later iterations' results and Tune).
-        aggregations = [a for a in EVAL_AGGREGATIONS if a != configured] + [configured]
+        members, aggregations = self.config.evaluated_policies()
+        configured = aggregations[-1]
         try:
-            for mode in list(range(k)) + aggregations:
-                if mode == aggregations[0]:
+            for mode in (list(range(k)) if members else []) + aggregations:
+                if members and mode == aggregations[0]:
                     returns = [results[f"member_{m}"].get(EPISODE_RETURN_MEAN, float("nan")) for m in range(k)]
                     self.set_selected_members(returns)
                 self._set_eval_policy_mode(mode)

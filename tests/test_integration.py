@@ -251,7 +251,11 @@ def test_ippo_trains_evaluates_members_and_aggregations_and_restores(ray_session
         .env_runners(num_env_runners=0)
         .training(num_policies=K, train_batch_size=600, minibatch_size=300, num_epochs=2)
         .rl_module(model_config={"fcnet_hiddens": [32, 32]})
-        .evaluation(evaluation_interval=1, evaluation_duration=2)
+        .evaluation(
+            evaluation_interval=1,
+            evaluation_duration=2,
+            evaluation_policies=["members", "ensemble", "median", "elite", "voting"],
+        )
     )
     algo = config.build_algo()
     try:

@@ -15,6 +15,7 @@ Eq. 20 fuses them per member over the actor's parameters, and each member's
 gradient is clipped to global norm ``grad_clip`` on its own.
 """
 
+import contextlib
 import logging
 from typing import Any, Dict
 
@@ -59,6 +60,34 @@ from rllib_depo.torch.depo_torch_rl_module import DVN_VALUES, LOG_STD, MEANS, ME
 logger = logging.getLogger(__name__)
 
 
+def check_precision(precision: str, device: torch.device):
+    """The autocast dtype of ``learner_precision`` on ``device`` (None for fp32).
+
+    Raises a ValueError before training when the device or the torch build cannot
+    run bf16 matmuls natively (CPUs without AVX512-BF16/AMX would emulate them,
+    slower than fp32).
+    """
+    if precision == "fp32":
+        return None
+    if precision != "bf16":
+        raise ValueError(f"learner_precision={precision!r} is unknown: use 'fp32' or 'bf16'.")
+    if device.type == "cuda":
+        supported = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        where = f"GPU {torch.cuda.get_device_name(device) if torch.cuda.is_available() else device}"
+    elif device.type == "cpu":
+        mkldnn = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+        supported = bool(mkldnn is not None and mkldnn())
+        where = "this CPU / torch build (no native bf16 matmuls: AVX512-BF16 or AMX, oneDNN)"
+    else:
+        supported, where = False, f"device {device}"
+    if not supported:
+        raise ValueError(
+            f"learner_precision='bf16' is not supported on {where}: bf16 would be emulated "
+            "or fail. Use learner_precision='fp32' (the default)."
+        )
+    return torch.bfloat16
+
+
 def own_rows_index(member: torch.Tensor, num_members: int):
     """``(B,)`` behaviour-member ids to a padded ``(K, M)`` row index and validity mask.
 
@@ -81,6 +110,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
     @override(DEPOLearner)
     def build(self) -> None:
         super().build()
+        self._autocast_dtype = check_precision(self.config.learner_precision, self._device)
         self._depo_div_loss: Dict[ModuleID, TensorType] = {}
         self._depo_metric_sums: Dict[ModuleID, TensorType] = {}
         self._depo_num_minibatches: Dict[ModuleID, int] = {}
@@ -125,14 +155,25 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         forward pass.
         """
         self._compute_off_policyness(batch)
-        fwd_out = {
-            mid: self.module[mid].unwrapped().forward_train(mbatch) for mid, mbatch in batch.items()
-        }
-        loss_per_module = self.compute_losses(fwd_out=fwd_out, batch=batch)
+        with self._autocast():
+            fwd_out = {
+                mid: self.module[mid].unwrapped().forward_train(mbatch) for mid, mbatch in batch.items()
+            }
+            loss_per_module = self.compute_losses(fwd_out=fwd_out, batch=batch)
         gradients = self.compute_gradients(loss_per_module)
         postprocessed_gradients = self.postprocess_gradients(gradients)
         self.apply_gradients(postprocessed_gradients)
         return fwd_out, loss_per_module, {}
+
+    def _autocast(self):
+        """bf16 autocast for the networks' matmuls (``learner_precision="bf16"``), else nothing.
+
+        The loss casts every network output to fp32 at once, so only the layers
+        (and their backward passes) run in bf16; weights, gradients and Adam stay fp32.
+        """
+        if self._autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self._device.type, dtype=self._autocast_dtype)
 
     @override(PPOTorchLearner)
     def compute_loss_for_module(
@@ -140,8 +181,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
     ) -> TensorType:
         module = self.module[module_id].unwrapped()
         k = module.num_members
-        means = fwd_out[MEANS]  # (K, B, A)
-        log_std = fwd_out[LOG_STD][:, None, :]  # (K, 1, A)
+        # Network outputs in fp32 from here on (bf16 under learner_precision="bf16").
+        means = fwd_out[MEANS].float()  # (K, B, A)
+        log_std = fwd_out[LOG_STD].float()[:, None, :]  # (K, 1, A)
         actions = batch[Columns.ACTIONS].float()
         mask = batch[Columns.LOSS_MASK].float() if Columns.LOSS_MASK in batch else torch.ones_like(
             batch[Columns.ACTION_LOGP]
@@ -182,7 +224,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             # The paper's KL(pi_i || pi_k) to each row's behaviour member (Eqs. 12-14).
             ref_mean, ref_log_std = (x[None] for x in batch[Columns.ACTION_DIST_INPUTS].float().chunk(2, dim=-1))
         kl = masked_mean(objectives.gaussian_kl(ref_mean, ref_log_std, means, log_std))
-        entropy = objectives.gaussian_entropy(fwd_out[LOG_STD])
+        entropy = objectives.gaussian_entropy(fwd_out[LOG_STD].float())
         entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
         task_loss = -task_surrogate
         total = task_loss - entropy_coeff * entropy
@@ -192,12 +234,12 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         # Critic k on the rows member k collected (or on all rows).
         obs = batch[Columns.OBS].float()
         if config.critic_on_shared_batch:
-            values = module.critic_values(obs)
+            values = module.critic_values(obs).float()
             vf_err = (values - batch[Postprocessing.VALUE_TARGETS][None]).pow(2)
             vf_loss = masked_mean(torch.clamp(vf_err, 0, config.vf_clip_param))
         else:
             idx, valid = own_rows_index(behaviour, k)
-            values = module.critic_values(obs[idx])  # (K, M)
+            values = module.critic_values(obs[idx]).float()  # (K, M)
             vf_err = (values - batch[Postprocessing.VALUE_TARGETS][idx]).pow(2)
             own_mask = valid.float() * mask[idx]
             vf_loss = (torch.clamp(vf_err, 0, config.vf_clip_param) * own_mask).sum(-1) / own_mask.sum(
@@ -212,7 +254,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             div_loss = -masked_mean(surrogate(ratio, div_adv, config.clip_param))
             div_reward_mean = masked_mean(batch[DIV_REWARDS].float().transpose(0, 1))
             if config.use_dvn:
-                dvn_err = (fwd_out[DVN_VALUES] - batch[DIV_VALUE_TARGETS].float().transpose(0, 1)).pow(2)
+                dvn_err = (fwd_out[DVN_VALUES].float() - batch[DIV_VALUE_TARGETS].float().transpose(0, 1)).pow(2)
                 dvn_loss = masked_mean(dvn_err)
                 total = total + dvn_loss
         self._depo_div_loss[module_id] = div_loss.sum() if config.use_diversity else None

@@ -1,0 +1,109 @@
+"""``learner_precision="bf16"``: bf16 autocast for the learner's networks, fp32 elsewhere.
+
+The reference is the same learner in fp32 on the same weights and batch. bf16 keeps
+8 of fp32's 24 mantissa bits, so every matmul input is rounded by up to 2^-9
+(0.2%) relative; oneDNN accumulates in fp32. Rounding errors of that size, spread
+over thousands of rows, leave each member's gradient direction almost unchanged:
+measured cosines were >= 0.9979 (256x256 networks, 2000 Hopper rows) and >= 0.9998
+(64x64). The tests assert > 0.99, which a real fault (a wrong sign, a loss computed
+in bf16 and losing the ratio's precision, a member's gradient mixed with another's)
+would not reach.
+"""
+
+import copy
+
+import gymnasium as gym
+import pytest
+import torch
+from conftest import small_depo_config
+
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+from rllib_depo import DEPOConfig, ppo_config_like
+from rllib_depo.torch.depo_torch_learner import check_precision
+from rllib_depo.torch.depo_torch_rl_module import MEANS
+
+ENV = "Hopper-v5"
+K = 3
+
+bf16_cpu = pytest.mark.skipif(
+    not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="this CPU has no native bf16 matmuls"
+)
+
+
+def _learner(precision, hidden=64):
+    cfg = (
+        small_depo_config(env=ENV, k=K, batch=1000)
+        .learners(learner_precision=precision)
+        .rl_module(model_config={"fcnet_hiddens": [hidden, hidden], "fcnet_activation": "relu"})
+    )
+    return cfg.build_learner(env=gym.make(ENV)), cfg
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    learner, cfg = _learner("fp32")
+    runner = SingleAgentEnvRunner(config=cfg)
+    runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
+    return runner.sample(num_timesteps=1000)
+
+
+def _gradients(learner, episodes):
+    """Per-member flattened task and diversity gradients of the actor, and the forward output."""
+    batch = learner._learner_connector(
+        rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
+    )[DEFAULT_MODULE_ID]
+    batch = {k: torch.as_tensor(v) for k, v in batch.items()}
+    module = learner.module[DEFAULT_MODULE_ID].unwrapped()
+    config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
+    with learner._autocast():
+        fwd = module.forward_train(batch)
+        task = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    div = learner._depo_div_loss.pop(DEFAULT_MODULE_ID)
+    actor = list(module.actor.parameters()) + [module.log_std]
+    g_t = torch.cat([g.reshape(K, -1) for g in torch.autograd.grad(task, actor, retain_graph=True)], 1)
+    g_d = torch.cat([g.reshape(K, -1) for g in torch.autograd.grad(div, actor)], 1)
+    return g_t.double(), g_d.double(), fwd, task
+
+
+@bf16_cpu
+@pytest.mark.parametrize("hidden", [64, 256])
+def test_bf16_gradients_point_where_fp32_gradients_point(episodes, hidden):
+    fp32, _ = _learner("fp32", hidden)
+    bf16, _ = _learner("bf16", hidden)
+    bf16.module.set_state(fp32.module.get_state())
+    a_t, a_d, a_fwd, a_loss = _gradients(fp32, episodes)
+    b_t, b_d, b_fwd, b_loss = _gradients(bf16, episodes)
+    # Autocast is on for bf16 (network outputs in bf16), off for fp32; the loss is fp32.
+    assert a_fwd[MEANS].dtype == torch.float32 and b_fwd[MEANS].dtype == torch.bfloat16
+    assert b_loss.dtype == torch.float32
+
+    def cos(x, y):
+        return (x * y).sum(1) / (x.norm(dim=1) * y.norm(dim=1))
+
+    assert (cos(a_t, b_t) > 0.99).all(), cos(a_t, b_t)
+    assert (cos(a_d, b_d) > 0.99).all(), cos(a_d, b_d)
+    # Not identical: bf16 really rounded something.
+    assert not torch.equal(a_t, b_t)
+
+
+@bf16_cpu
+def test_bf16_updates_keep_fp32_weights_and_optimizer_state(episodes):
+    learner, _ = _learner("bf16")
+    learner.update(episodes=copy.deepcopy(episodes), num_epochs=1, minibatch_size=500)
+    module = learner.module[DEFAULT_MODULE_ID].unwrapped()
+    assert all(p.dtype == torch.float32 for p in module.parameters())
+    for optim in learner._named_optimizers.values():
+        for state in optim.state.values():
+            assert all(v.dtype == torch.float32 for v in state.values() if torch.is_tensor(v) and v.dim() > 0)
+
+
+def test_precision_setting_is_checked():
+    with pytest.raises(ValueError, match="learner_precision='fp16' is unknown"):
+        DEPOConfig().environment(ENV).learners(learner_precision="fp16").validate()
+    with pytest.raises(ValueError, match="not supported on device meta"):
+        check_precision("bf16", torch.device("meta"))
+    assert check_precision("fp32", torch.device("cpu")) is None
+    # RLlib's PPO baseline stays RLlib's (fp32).
+    ppo = ppo_config_like(DEPOConfig().environment(ENV).learners(learner_precision="bf16"))
+    assert not hasattr(ppo, "learner_precision")
