@@ -1,7 +1,8 @@
 """Cost benchmark: RLlib PPO and DEPO side by side in one run.
 
-Iterations of the two alternate, so both see the same machine state. Both
-algorithms use the same env, env runners, env copies per runner, train
+Iterations of the algorithms alternate, so all see the same machine state. DEPO runs in each
+learner precision of ``--precisions`` (fp32 and bf16 autocast), PPO in fp32. All
+use the same env, env runners, env copies per runner, train
 batch, minibatch, epochs and 256x256 ReLU networks (the paper's settings by
 default). Per iteration it prints sampling seconds, learner seconds, the whole
 iteration and the learner's peak memory, then the medians and DEPO/PPO ratios.
@@ -17,7 +18,8 @@ size every 5 ms during the first ``learner_group.update``; the peak above the
 RSS before the update (activations, gradients, temporaries) is reported next to
 the exact bytes of the learner's parameters and optimizer state.
 
-    python benchmarks/throughput.py                      # paper settings, Hopper-v5, K=5
+    python benchmarks/throughput.py                      # paper settings, Hopper-v5, K=5, fp32 + bf16
+    python benchmarks/throughput.py --num-gpus-per-learner 1   # learner on a GPU (benchmarks/gpu_check.sh)
     python benchmarks/throughput.py --sweep              # K and env-runner scaling
     python benchmarks/throughput.py --iterations 2 --train-batch-size 2000
 """
@@ -36,22 +38,33 @@ import ray
 from rllib_depo import DEPOConfig, ppo_config_like
 
 
+def depo_name(precision: str) -> str:
+    return "DEPO" if precision == "fp32" else f"DEPO-{precision}"
+
+
 def make_configs(args):
-    depo = (
-        DEPOConfig()
-        .environment(args.env)
-        .env_runners(num_env_runners=args.num_env_runners, num_envs_per_env_runner=args.num_envs)
-        .training(
-            num_policies=args.num_policies,
-            train_batch_size=args.train_batch_size,
-            minibatch_size=args.minibatch_size,
-            num_epochs=args.num_epochs,
+    """PPO (fp32, RLlib's) and DEPO in each of ``args.precisions``, same settings."""
+    configs = {}
+    for precision in args.precisions:
+        depo = (
+            DEPOConfig()
+            .environment(args.env)
+            .env_runners(num_env_runners=args.num_env_runners, num_envs_per_env_runner=args.num_envs)
+            .training(
+                num_policies=args.num_policies,
+                train_batch_size=args.train_batch_size,
+                minibatch_size=args.minibatch_size,
+                num_epochs=args.num_epochs,
+            )
+            .learners(num_gpus_per_learner=args.num_gpus_per_learner, learner_precision=precision)
+            .rl_module(model_config={"fcnet_hiddens": [256, 256], "fcnet_activation": "relu"})
+            .debugging(seed=args.seed)
         )
-        .rl_module(model_config={"fcnet_hiddens": [256, 256], "fcnet_activation": "relu"})
-        .debugging(seed=args.seed)
-    )
-    # PPO with DEPO's networks (one member's) and hyper-parameters.
-    return {"PPO": ppo_config_like(depo), "DEPO": depo}
+        if not configs:
+            # PPO with DEPO's networks (one member's) and hyper-parameters, in fp32.
+            configs["PPO"] = ppo_config_like(depo)
+        configs[depo_name(precision)] = depo
+    return configs
 
 
 class _Stopwatch:
@@ -191,14 +204,19 @@ ROWS = [
 
 
 def print_comparison(title, medians):
-    ppo, depo = medians["PPO"], medians["DEPO"]
+    """PPO's figures, then each DEPO variant's and its ratio to PPO's."""
+    ppo = medians["PPO"]
+    names = [n for n in medians if n != "PPO"]
     print()
     print(title)
-    print(f"{'':9s}{'PPO':>10s}{'DEPO':>10s}{'DEPO/PPO':>10s}")
+    print(f"{'':9s}{'PPO':>10s}" + "".join(f"{n:>11s}{n + '/PPO':>14s}" for n in names))
     for label, get, fmt, meaning in ROWS:
-        a, b = get(ppo), get(depo)
-        ratio = b / a if a else float("nan")
-        print(f"{label:9s}{fmt.format(a)}{fmt.format(b)}{ratio:9.2f}x  ({meaning})", flush=True)
+        a = get(ppo)
+        cells = ""
+        for n in names:
+            b = get(medians[n])
+            cells += f" {fmt.format(b)}{(b / a if a else float('nan')):13.2f}x"
+        print(f"{label:9s}{fmt.format(a)}{cells}  ({meaning})", flush=True)
 
 
 def memory_probe(args):
@@ -217,12 +235,13 @@ def memory_probe(args):
 
 
 def measure_memory(a):
-    """Learner memory of PPO and DEPO, each in a fresh process with the same settings."""
+    """Learner memory of PPO and each DEPO variant, each in a fresh process with the same settings."""
     out = {}
-    for name in ("PPO", "DEPO"):
+    for name in make_configs(a):
         cmd = [sys.executable, os.path.abspath(__file__), "--memory-probe", name, "--env", a.env]
-        for opt in ("num_policies", "num_env_runners", "num_envs", "train_batch_size", "minibatch_size", "num_epochs", "num_cpus", "seed"):
+        for opt in ("num_policies", "num_env_runners", "num_envs", "train_batch_size", "minibatch_size", "num_epochs", "num_cpus", "seed", "num_gpus_per_learner"):
             cmd += ["--" + opt.replace("_", "-"), str(getattr(a, opt))]
+        cmd += ["--precisions", *a.precisions]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         line = [l for l in proc.stdout.splitlines() if l.startswith("MEMORY ")]
         if proc.returncode or not line:
@@ -260,10 +279,24 @@ def main(argv=None):
     p.add_argument("--num-cpus", type=int, default=2, help="CPUs given to ray.init (default 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sweep", action="store_true", help="K = 1, 3, 5, 10 (1 env runner, K envs) and 0, 1, 2 env runners (K = 5)")
-    p.add_argument("--memory-probe", choices=["PPO", "DEPO"], help=argparse.SUPPRESS)
+    p.add_argument("--precisions", nargs="+", choices=["fp32", "bf16"], default=["fp32", "bf16"],
+                   help="DEPO learner precisions to compare with fp32 PPO (default fp32 bf16; bf16 is "
+                   "left out with a note where the learner device has no native bf16)")
+    p.add_argument("--num-gpus-per-learner", type=float, default=0, help="GPUs per learner (default 0: CPU)")
+    p.add_argument("--memory-probe", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.iterations < 1:
         p.error(f"--iterations {args.iterations} must be >= 1")
+    if "bf16" in args.precisions:
+        import torch
+
+        from rllib_depo.torch.depo_torch_learner import check_precision
+
+        try:
+            check_precision("bf16", torch.device("cuda" if args.num_gpus_per_learner else "cpu"))
+        except ValueError as e:
+            print(f"bf16 left out: {e}", flush=True)
+            args.precisions = [x for x in args.precisions if x != "bf16"]
 
     # PPO's and DEPO's env runners are alive at once (they take turns): give Ray
     # enough logical CPUs for both sets, whatever the cores.
@@ -280,22 +313,23 @@ def main(argv=None):
         by_runners = {n: run_one(args, 5, n) for n in (0, 1, 2)}
     finally:
         ray.shutdown()
-    print("\nDEPO's cost against K (1 env runner x K envs), DEPO/PPO ratios measured side by side:")
-    print(f"{'K':>3s}{'learn s':>9s}{'/K':>7s}{'learn x':>9s}{'iter x':>8s}{'sample x':>10s}{'peak MB':>9s}{'state MB':>9s}")
-    for k, m in by_k.items():
-        d, q = m["DEPO"], m["PPO"]
-        print(
-            f"{k:3d}{d['learn_s']:9.2f}{d['learn_s'] / k:7.2f}{d['learn_s'] / q['learn_s']:8.2f}x{d['total_s'] / q['total_s']:7.2f}x"
-            f"{(d['steps'] / d['sample_s']) / (q['steps'] / q['sample_s']):9.2f}x{d['peak_mb']:9.0f}{d['state_mb']:9.1f}"
-        )
-    t = {k: m["DEPO"]["learn_s"] for k, m in by_k.items()}
-    print(f"learner time K=10 / K=5: {t[10] / t[5]:.2f} (linear: 2.00); K=5 / K=1: {t[5] / t[1]:.2f} (linear: 5.00)")
-    print("\nDEPO against env runners (K = 5):")
-    print(f"{'runners':>8s}{'sample/s':>10s}{'sample x':>10s}{'iter s':>8s}{'iter x':>8s}")
-    for n, m in by_runners.items():
-        d, q = m["DEPO"], m["PPO"]
-        sd, sq = d["steps"] / d["sample_s"], q["steps"] / q["sample_s"]
-        print(f"{n:8d}{sd:10.0f}{sd / sq:9.2f}x{d['total_s']:8.2f}{d['total_s'] / q['total_s']:7.2f}x")
+    for name in [depo_name(x) for x in args.precisions]:
+        print(f"\n{name}'s cost against K (1 env runner x K envs), {name}/PPO ratios measured side by side:")
+        print(f"{'K':>3s}{'learn s':>9s}{'/K':>7s}{'learn x':>9s}{'iter x':>8s}{'sample x':>10s}{'peak MB':>9s}{'state MB':>9s}")
+        for k, m in by_k.items():
+            d, q = m[name], m["PPO"]
+            print(
+                f"{k:3d}{d['learn_s']:9.2f}{d['learn_s'] / k:7.2f}{d['learn_s'] / q['learn_s']:8.2f}x{d['total_s'] / q['total_s']:7.2f}x"
+                f"{(d['steps'] / d['sample_s']) / (q['steps'] / q['sample_s']):9.2f}x{d['peak_mb']:9.0f}{d['state_mb']:9.1f}"
+            )
+        t = {k: m[name]["learn_s"] for k, m in by_k.items()}
+        print(f"learner time K=10 / K=5: {t[10] / t[5]:.2f} (linear: 2.00); K=5 / K=1: {t[5] / t[1]:.2f} (linear: 5.00)")
+        print(f"\n{name} against env runners (K = 5):")
+        print(f"{'runners':>8s}{'sample/s':>10s}{'sample x':>10s}{'iter s':>8s}{'iter x':>8s}")
+        for n, m in by_runners.items():
+            d, q = m[name], m["PPO"]
+            sd, sq = d["steps"] / d["sample_s"], q["steps"] / q["sample_s"]
+            print(f"{n:8d}{sd:10.0f}{sd / sq:9.2f}x{d['total_s']:8.2f}{d['total_s'] / q['total_s']:7.2f}x")
 
 
 if __name__ == "__main__":
