@@ -261,13 +261,14 @@ def cmd_plot(args) -> int:
 def cmd_keys(args) -> int:
     from ray.rllib.algorithms.algorithm import Algorithm
 
-    from rllib_depo.experiments import resolve_trainable, valid_config_keys
+    from rllib_depo.config_keys import valid_config_keys
+    from rllib_depo.experiments import resolve_trainable
 
     cls = resolve_trainable(args.run)
     if not (isinstance(cls, type) and issubclass(cls, Algorithm)):
         raise UserInputError(f"{args.run} is not an RLlib algorithm; its config keys are its own.")
     defaults = cls.get_default_config().to_dict()
-    for key in valid_config_keys(cls):
+    for key in valid_config_keys(type(cls.get_default_config())):
         # Listed once, under the config dict's names (e.g. `lambda`; `lambda_` works too).
         if key in defaults or "_" + key in defaults:
             print(f"{key}: {defaults.get(key, defaults.get('_' + key))!r}")

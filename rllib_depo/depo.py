@@ -73,7 +73,8 @@ KL_COEFF = "kl_coeff"
 # and the fraction of member k's action-mean components outside the executed bounds.
 MEMBER_SPREAD = "member_spread"
 MEANS_OUT_OF_BOUNDS = "means_out_of_bounds"
-# Minibatch updates skipped this iteration because a gradient was not finite.
+# Minibatch steps skipped this iteration because a gradient was not finite: per
+# member under member_key(k, ...), summed over members without the prefix.
 SKIPPED_UPDATES = "num_skipped_updates"
 # The adapted beta of the "extra_loss" / "adaptive_bisector" fusions (Fig. 6 ablations).
 BETA = "beta"
@@ -109,6 +110,10 @@ KL_REFERENCES = ("behaviour", "own")
 GRAD_CLIP_SCOPES = ("member", "network")
 OBSERVATION_FILTERS = ("NoFilter", "MeanStdFilter")
 LEARNER_PRECISIONS = ("fp32", "bf16")
+
+
+# `DEPOConfig.to_dict` marker: num_envs_per_env_runner was not set, it follows K.
+_FOLLOWS_K = "_num_envs_per_env_runner_follows_num_policies"
 
 
 def member_key(k: int, name: str) -> str:
@@ -187,9 +192,8 @@ class DEPOConfig(PPOConfig):
         self.train_batch_size = 10000
         self.minibatch_size = 1024
         self.num_epochs = 20
-        # One env copy per member by default; see `validate()`.
-        self.num_envs_per_env_runner = self.num_policies
-        self._num_envs_set_by_user = False
+        # One env copy per member unless set: see `num_envs_per_env_runner`.
+        self._num_envs_per_env_runner_user = None
         # Per-member episode returns.
         self.callbacks_on_episode_end = [log_member_episode_return]
         # Env runners whose checkpointed state resumes sampling exactly (RNGs, env
@@ -213,11 +217,37 @@ class DEPOConfig(PPOConfig):
 
         return DEPOTorchLearner
 
+    # ---- env copies follow K ---------------------------------------------------
+
+    @property
+    def num_envs_per_env_runner(self):
+        """Env copies per env runner: K (one per member) unless set explicitly.
+
+        Resolved whenever it is read, so it follows ``num_policies`` however K is
+        set: ``.training(num_policies=...)``, a dict config, or a Tune search
+        (``tune.grid_search([2, 3])``) resolved after this config was written.
+        """
+        user = self.__dict__.get("_num_envs_per_env_runner_user")
+        if user is None and self.__dict__.get("_num_envs_set_by_user"):
+            user = self.__dict__.get("num_envs_per_env_runner")  # configs saved by rllib-depo 0.1.0
+        if user is not None:
+            return user
+        k = self.__dict__.get("num_policies")
+        return k if isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 else 1
+
+    @num_envs_per_env_runner.setter
+    def num_envs_per_env_runner(self, value) -> None:
+        self._num_envs_per_env_runner_user = value
+
     @override(AlgorithmConfig)
-    def env_runners(self, *args, num_envs_per_env_runner=NotProvided, **kwargs) -> Self:
-        if num_envs_per_env_runner is not NotProvided:
-            self._num_envs_set_by_user = True
-        return super().env_runners(*args, num_envs_per_env_runner=num_envs_per_env_runner, **kwargs)
+    def to_dict(self) -> Dict[str, Any]:
+        # The resolved count for readers of the dict; the marker keeps it following K
+        # through `update_from_dict` (Tune resolves K after this dict is written).
+        config = super().to_dict()
+        config["num_envs_per_env_runner"] = self.num_envs_per_env_runner
+        config[_FOLLOWS_K] = self._num_envs_per_env_runner_user is None
+        config.pop("_num_envs_per_env_runner_user", None)
+        return config
 
     @override(AlgorithmConfig)
     def learners(self, *args, learner_precision: Optional[str] = NotProvided, **kwargs) -> Self:
@@ -270,16 +300,23 @@ class DEPOConfig(PPOConfig):
 
     @override(AlgorithmConfig)
     def update_from_dict(self, config_dict: Dict[str, Any]) -> Self:
-        # Dict configs (Tune, YAML tuned examples) follow the same rule as
-        # `.training(num_policies=K)`: one env copy per member unless the user set
-        # num_envs_per_env_runner.
-        super().update_from_dict(config_dict)
-        if "num_envs_per_env_runner" in config_dict:
-            self._num_envs_set_by_user = bool(config_dict.get("_num_envs_set_by_user", True))
-        elif "num_policies" in config_dict and not self._num_envs_set_by_user:
-            k = self.num_policies
-            if isinstance(k, int) and not isinstance(k, bool) and k >= 1:
-                self.num_envs_per_env_runner = k
+        """RLlib's, with every key checked first: an unknown key (``num_polices``) is an
+        error naming the nearest valid one, ``model_config`` sets the model config
+        and the old stack's ``model`` is refused with the fix (`rllib_depo.config_keys`)."""
+        from rllib_depo.config_keys import to_attribute_names, unknown_key_message
+
+        config_dict = dict(config_dict)
+        if "model" in config_dict and config_dict["model"] == self.model:
+            del config_dict["model"]  # the unused old-stack default, as `to_dict` writes it
+        follows_k = config_dict.pop(_FOLLOWS_K, False)
+        config_dict.pop("_num_envs_set_by_user", None)  # configs saved by rllib-depo 0.1.0
+        for key in config_dict:
+            problem = unknown_key_message(str(key), type(self), f"{type(self).__name__} dict config")
+            if problem:
+                raise ValueError(problem)
+        super().update_from_dict(to_attribute_names(config_dict))
+        if follows_k:
+            self._num_envs_per_env_runner_user = None
         return self
 
     @override(AlgorithmConfig)
@@ -438,8 +475,6 @@ class DEPOConfig(PPOConfig):
         super().training(**kwargs)
         if num_policies is not NotProvided:
             self.num_policies = num_policies
-            if not self._num_envs_set_by_user and isinstance(num_policies, int) and num_policies >= 1:
-                self.num_envs_per_env_runner = num_policies
         for name, value in (
             ("tau", tau),
             ("use_diversity", use_diversity),
@@ -620,6 +655,13 @@ class DEPOConfig(PPOConfig):
                 "one after another, which must all see the same weights. Set it "
                 "to False."
             )
+        if self._torch_grad_scaler_class is not None:
+            self._value_error(
+                "_torch_grad_scaler_class is set: DEPO takes its two gradients with "
+                "torch.autograd.grad and fuses them (Eq. 20), which a loss-scaling GradScaler "
+                "(fp16 AMP) cannot unscale correctly. Leave it unset; for mixed precision use "
+                "`.learners(learner_precision='bf16')`, which needs no loss scaling."
+            )
         if self.grad_clip is not None and not self.grad_clip > 0:
             self._value_error(f"grad_clip={self.grad_clip!r} must be > 0 or None.")
         if self.framework_str != "torch":
@@ -657,9 +699,40 @@ def probe_env_spaces(config: AlgorithmConfig):
             "register it with ray.tune.register_env."
         ) from e
     try:
+        from ray.rllib.env.multi_agent_env import MultiAgentEnv
+
+        if isinstance(getattr(env, "unwrapped", env), MultiAgentEnv) or isinstance(env, MultiAgentEnv):
+            raise ValueError(_multi_agent_message(env_spec))
         return env.observation_space, env.action_space
     finally:
         env.close()
+
+
+def _multi_agent_message(env_spec) -> str:
+    return (
+        f"env {env_spec!r} is a multi-agent env: DEPO trains an ensemble of K policies for one "
+        "single-agent task (each member acting alone in its own env copies) and does not "
+        "support multi-agent envs or `.multi_agent(...)` setups. Use RLlib's PPO for "
+        "multi-agent training, or give DEPO a single-agent gymnasium.Env view of the task "
+        "(one agent acting, the others scripted or frozen)."
+    )
+
+
+def probe_module_spaces(config: AlgorithmConfig):
+    """The (observation, action) spaces DEPO's module sees: the env's, after the
+    configured env-to-module connector pieces (e.g. RLlib's ``FlattenObservations``
+    turns a Dict observation into a flat Box).
+
+    Raises a ValueError naming the env when it cannot be created or is multi-agent.
+    """
+    if config.is_multi_agent:
+        raise ValueError(_multi_agent_message(config.env))
+    obs_space, act_space = probe_env_spaces(config)
+    from ray.rllib.env import INPUT_ENV_SINGLE_SPACES, INPUT_ENV_SPACES
+
+    spaces = {INPUT_ENV_SINGLE_SPACES: (obs_space, act_space), INPUT_ENV_SPACES: (obs_space, act_space)}
+    pipeline = config.build_env_to_module_connector(spaces=spaces)
+    return pipeline.observation_space, act_space
 
 
 class DEPO(PPO):
@@ -675,7 +748,7 @@ class DEPO(PPO):
         # Fail on an env DEPO cannot handle before any actor starts.
         from rllib_depo.torch.depo_torch_rl_module import check_spaces
 
-        check_spaces(*probe_env_spaces(self.config))
+        check_spaces(*probe_module_spaces(self.config))
         super().setup(config)
 
     @override(Algorithm)

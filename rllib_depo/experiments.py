@@ -17,7 +17,6 @@ the default instead. Here an unknown config or stop key is an error naming the
 key, the file and the nearest valid key, raised before Ray starts.
 """
 
-import difflib
 import json
 import math
 import os
@@ -28,31 +27,11 @@ from typing import Any, Dict, List, Optional
 import yaml
 from ray.tune import Callback
 
+from rllib_depo.config_keys import did_you_mean, to_attribute_names, unknown_key_message
 from rllib_depo.errors import UserInputError
 
 # Top-level keys of one experiment in a tuned-example file.
 EXPERIMENT_KEYS = ("env", "run", "stop", "config")
-
-# Config keys this loader translates: the new API stack's network settings live in
-# ``model_config`` (`.rl_module(model_config=...)`); the old stack's ``model`` is ignored there.
-_RENAMED_CONFIG_KEYS = {"model_config": "_model_config"}
-_REJECTED_CONFIG_KEYS = {
-    "model": "`model` configures the old API stack's ModelV2 and is ignored on the new "
-    "stack DEPO and RLlib 2.61 use; put network settings under `model_config` "
-    "(e.g. model_config: {fcnet_hiddens: [256, 256], fcnet_activation: relu})",
-}
-
-# Old-style names `update_from_dict` translates (AlgorithmConfig._translate_special_keys).
-_OLD_ALIASES = (
-    "callbacks",
-    "create_env_on_driver",
-    "custom_eval_function",
-    "framework",
-    "input",
-    "lambda",
-    "num_cpus_for_driver",
-    "num_workers",
-)
 
 # Stopping criteria: Tune compares result[key] >= value after flattening with "/".
 # Scalars at the top of every RLlib result, then nested families (k = member index).
@@ -89,17 +68,6 @@ def _example_stop_keys() -> List[str]:
         "learners/__all_modules__/num_env_steps_trained_lifetime",
     ]
     return keys
-
-
-def nearest(word: str, candidates) -> Optional[str]:
-    """The closest candidate to ``word`` (difflib ratio), or None when nothing is close."""
-    match = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.5)
-    return match[0] if match else None
-
-
-def _did_you_mean(word: str, candidates) -> str:
-    guess = nearest(word, candidates)
-    return f" Did you mean {guess!r}?" if guess else ""
 
 
 @dataclass
@@ -145,7 +113,7 @@ def load_experiments(path: str) -> Dict[str, Dict[str, Any]]:
             if key not in EXPERIMENT_KEYS:
                 raise UserInputError(
                     f"{path}: experiment {name!r} has unknown key {key!r}; an experiment has keys "
-                    f"{EXPERIMENT_KEYS}.{_did_you_mean(str(key), EXPERIMENT_KEYS)}"
+                    f"{EXPERIMENT_KEYS}.{did_you_mean(str(key), EXPERIMENT_KEYS)}"
                 )
         if "run" not in spec:
             raise UserInputError(f"{path}: experiment {name!r} needs `run:` (the trainable, e.g. DEPO, IPPO or PPO).")
@@ -200,35 +168,18 @@ def resolve_trainable(name: str, source: str = "<command line>"):
         return ALGORITHMS[name]()[0]
     known = ["DEPO", "IPPO"] + sorted(ALGORITHMS)
     raise UserInputError(
-        f"{source}: `run: {name}` is not a registered trainable.{_did_you_mean(name, known)} "
+        f"{source}: `run: {name}` is not a registered trainable.{did_you_mean(name, known)} "
         f"Known RLlib algorithms: {', '.join(known)}; register others with ray.tune.register_trainable."
     )
 
 
-def valid_config_keys(algo_cls) -> List[str]:
-    """Every key ``update_from_dict`` understands for ``algo_cls``'s config."""
-    config = algo_cls.get_default_config()
-    keys = {k for k in config.to_dict() if not k.startswith("_")}
-    keys |= {config._translate_special_keys(k, warn_deprecated=False) for k in list(keys)}
-    keys |= set(_OLD_ALIASES) | {"train_batch_size_per_learner"}
-    keys |= set(_RENAMED_CONFIG_KEYS)
-    keys -= set(_REJECTED_CONFIG_KEYS)
-    return sorted(keys)
-
-
-def _check_config_keys(config: Dict[str, Any], valid: List[str], where: str) -> None:
-    valid_set = set(valid)
+def _check_config_keys(config: Dict[str, Any], config_cls, where: str) -> None:
     for key, value in config.items():
-        if key in _REJECTED_CONFIG_KEYS:
-            raise UserInputError(f"{where}: config key {key!r}: {_REJECTED_CONFIG_KEYS[key]}.")
-        if key not in valid_set:
-            raise UserInputError(
-                f"{where}: unknown config key {key!r}.{_did_you_mean(key, valid)} RLlib would "
-                "accept it silently and train with the default; `rllib-depo keys RUN` lists "
-                "the valid keys."
-            )
+        problem = unknown_key_message(str(key), config_cls, where)
+        if problem or str(key).startswith("_"):
+            raise UserInputError(problem or f"{where}: config key {key!r} is private to RLlib; leave it out.")
         if key == "evaluation_config" and isinstance(value, dict):
-            _check_config_keys(value, valid, f"{where} (evaluation_config)")
+            _check_config_keys(value, config_cls, f"{where} (evaluation_config)")
 
 
 def check_stop_keys(stop: Dict[str, Any], where: str) -> None:
@@ -240,7 +191,7 @@ def check_stop_keys(stop: Dict[str, Any], where: str) -> None:
             )
         if key not in _TOP_LEVEL_STOP_KEYS and not any(p.fullmatch(key) for p in _STOP_KEY_PATTERNS):
             raise UserInputError(
-                f"{where}: unknown stop key {key!r}.{_did_you_mean(key, _example_stop_keys())} Tune "
+                f"{where}: unknown stop key {key!r}.{did_you_mean(key, _example_stop_keys())} Tune "
                 "would only warn and train until another criterion stops it. Valid keys are result "
                 f"metrics such as {', '.join(_TOP_LEVEL_STOP_KEYS[:3])}, env_runners/episode_return_mean, "
                 "evaluation/ensemble/episode_return_mean."
@@ -256,13 +207,6 @@ def _first_variant(value):
             return _first_variant(value["grid_search"][0])
         return {k: _first_variant(v) for k, v in value.items()}
     return value
-
-
-def _to_update_dict(config: Dict[str, Any]) -> Dict[str, Any]:
-    out = {_RENAMED_CONFIG_KEYS.get(k, k): v for k, v in config.items()}
-    if isinstance(out.get("evaluation_config"), dict):
-        out["evaluation_config"] = _to_update_dict(out["evaluation_config"])
-    return out
 
 
 def deep_merge(base: Dict[str, Any], overrides: Dict[str, Any]) -> Dict[str, Any]:
@@ -320,11 +264,11 @@ def prepare(
     from ray.rllib.algorithms.algorithm import Algorithm
 
     if isinstance(trainable, type) and issubclass(trainable, Algorithm):
-        _check_config_keys(config, valid_config_keys(trainable), f"{source}: {name}.config")
+        _check_config_keys(config, type(trainable.get_default_config()), f"{source}: {name}.config")
         check_env_exists(env)
         check = trainable.get_default_config()
         try:
-            check.update_from_dict(_to_update_dict(_first_variant(config)))
+            check.update_from_dict(to_attribute_names(_first_variant(config)))
             check.environment(env)
             check.validate()
             preflight_env(trainable, check)
@@ -333,7 +277,7 @@ def prepare(
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             raise UserInputError(f"{source}: {name}: {e}") from None
     return Experiment(
-        name=name, run=spec["run"], env=env, stop=stop, config=_to_update_dict(config),
+        name=name, run=spec["run"], env=env, stop=stop, config=to_attribute_names(config),
         source=source, trainable=trainable, num_samples=samples,
     )
 
@@ -350,7 +294,7 @@ def check_env_exists(env) -> None:
             except gym.error.Error as e:
                 ids = list(gym.envs.registry)
                 raise UserInputError(
-                    f"env {env!r} does not exist: {e}.{_did_you_mean(env, ids)} Use a gymnasium id "
+                    f"env {env!r} does not exist: {e}.{did_you_mean(env, ids)} Use a gymnasium id "
                     "(MuJoCo tasks: `pip install \"gymnasium[mujoco]\"`, ids like Hopper-v5) or register "
                     "the env with ray.tune.register_env."
                 ) from None
@@ -358,14 +302,15 @@ def check_env_exists(env) -> None:
 
 def preflight_env(algo_cls, config) -> None:
     """Make one env copy (so it fails here, not in an actor) and check DEPO's spaces."""
-    from rllib_depo.depo import DEPO, probe_env_spaces
+    from rllib_depo.depo import DEPO, probe_env_spaces, probe_module_spaces
 
     check_env_exists(config.env)
-    spaces = probe_env_spaces(config)
     if issubclass(algo_cls, DEPO):
         from rllib_depo.torch.depo_torch_rl_module import check_spaces
 
-        check_spaces(*spaces)
+        check_spaces(*probe_module_spaces(config))
+    else:
+        probe_env_spaces(config)
 
 
 # ---- running ------------------------------------------------------------------

@@ -30,6 +30,7 @@ from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
 from ray.rllib.utils.numpy import convert_to_numpy
 from ray.tune.registry import register_env
 from rllib_depo.depo import NUM_ENV_STEPS_SAMPLED_MEMBER, SKIPPED_UPDATES, member_key
+from rllib_depo.depo_advantages import DIV_ADVANTAGES
 from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
 
 K = 3
@@ -255,6 +256,38 @@ def test_non_finite_gradient_skips_the_update_and_leaves_weights_unchanged():
     # A finite batch afterwards trains normally.
     assert update(cols)[SKIPPED_UPDATES] == 0
     assert any(not torch.equal(before[k], v) for k, v in trained().items())
+
+
+def test_one_members_non_finite_gradient_skips_only_that_members_step():
+    cfg = small_depo_config(k=K, batch=300)
+    learner = cfg.build_learner(env=gym.make("Pendulum-v1"))
+    runner = SingleAgentEnvRunner(config=cfg)
+    runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
+    episodes = runner.sample(num_timesteps=300)
+    runner.stop()
+    out = learner._learner_connector(rl_module=learner.module, episodes=episodes, batch={}, shared_data={})
+    cols = {k: convert_to_numpy(v) for k, v in out[DEFAULT_MODULE_ID].items()}
+    n = len(cols[Postprocessing.ADVANTAGES])
+    cols[DIV_ADVANTAGES] = cols[DIV_ADVANTAGES].copy()
+    cols[DIV_ADVANTAGES][5, 1] = np.nan  # member 1's diversity gradient only
+    module = learner.module[DEFAULT_MODULE_ID].unwrapped()
+    before = {k: v.detach().clone() for k, v in module.named_parameters()}
+    adam_before = {id(p): {k: v.clone() for k, v in st.items()} for p, st in learner.get_optimizer().state.items()}
+    batch = MultiAgentBatch({DEFAULT_MODULE_ID: SampleBatch(cols)}, env_steps=n)
+    res = learner.update(batch=batch, num_epochs=1, minibatch_size=n, shuffle_batch_per_epoch=False)
+    stats = convert_to_numpy(res)[DEFAULT_MODULE_ID]
+    assert [stats[member_key(k, SKIPPED_UPDATES)] for k in range(K)] == [0, 1, 0]
+    assert stats[SKIPPED_UPDATES] == 1
+    for name, p in module.named_parameters():
+        if name.startswith("target_actor"):
+            continue
+        assert torch.equal(p[1], before[name][1]), name  # member 1 untouched
+        assert not torch.equal(p[0], before[name][0]) and not torch.equal(p[2], before[name][2]), name
+        for key, value in learner.get_optimizer().state[p].items():
+            if value.dim() > 0:
+                old = adam_before.get(id(p), {}).get(key, torch.zeros_like(value))
+                assert torch.equal(value[1], old[1]), (name, key)
+    assert all(torch.isfinite(p).all() for p in module.parameters())
 
 
 def _leaves(obj):

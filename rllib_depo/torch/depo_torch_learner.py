@@ -115,8 +115,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         self._depo_metric_sums: Dict[ModuleID, TensorType] = {}
         self._depo_num_minibatches: Dict[ModuleID, int] = {}
         self._depo_similarity: Dict[ModuleID, TensorType] = {}
-        self._depo_skip_update: Dict[ModuleID, bool] = {}
-        self._depo_skipped_updates: Dict[ModuleID, int] = {}
+        self._depo_bad_members: Dict[ModuleID, TensorType] = {}
+        self._depo_skipped_updates: Dict[ModuleID, TensorType] = {}
 
     def _set_kl_coeffs(self, module_id, coeffs) -> None:
         self.depo_kl_coeffs[module_id].data.copy_(torch.as_tensor(coeffs, device=self._device))
@@ -315,7 +315,13 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             # entry is, barring overflow past 3e38, which is skipped as well).
             norm_o = flat_o.norm(dim=1)
             norms = [flat_t.norm(dim=1), norm_o] + ([flat_d.norm(dim=1)] if flat_d is not None else [])
-            self._check_finite(module_id, torch.stack(norms), flat_t, flat_o, flat_d)
+            bad = self._check_finite(module_id, torch.stack(norms), flat_t, flat_o, flat_d)
+            if bad is not None:
+                # Those members skip this step: zero gradients keep the fusion finite.
+                self._depo_bad_members[module_id] = bad
+                flat_t, flat_o = (torch.where(bad[:, None], 0.0, x) for x in (flat_t, flat_o))
+                flat_d = torch.where(bad[:, None], 0.0, flat_d) if flat_d is not None else None
+                norm_o = flat_o.norm(dim=1)
             if flat_d is not None:
                 if config.fusion == "bisector":
                     fused = objectives.fuse_gradients(flat_t, flat_d)  # Eq. 20, per member
@@ -368,16 +374,16 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
     def _is_distributed(self) -> bool:
         return self.config.num_learners > 1 and torch.distributed.is_available() and torch.distributed.is_initialized()
 
-    def _check_finite(self, module_id, norms, flat_t, flat_o, flat_d) -> None:
-        """Flags a minibatch whose gradients are not finite; its update is skipped.
+    def _check_finite(self, module_id, norms, flat_t, flat_o, flat_d):
+        """The members whose gradients are not finite (a ``(K,)`` bool tensor), or None.
 
-        One check over the members' gradient norms ``(3, K)`` (instead of RLlib's
-        one per tensor); a warning names the members and the gradient concerned.
+        One check over the members' gradient norms ``(3, K)`` (instead of RLlib's one
+        per tensor); a warning names the members and the gradient concerned. Those
+        members skip this minibatch's step (`apply_gradients`); the others step.
         """
         if bool(torch.isfinite(norms).all()):
-            return
+            return None
         bad = ~torch.isfinite(norms).all(dim=0)
-        self._depo_skip_update[module_id] = True
         parts = []
         for k in torch.nonzero(bad).flatten().tolist():
             names = [
@@ -387,29 +393,60 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             ]
             parts.append(f"member {k}: non-finite {', '.join(names) or 'gradient norm (overflow past 3e38)'}")
         logger.warning(
-            f"DEPO skipped an update of module {module_id!r}: {'; '.join(parts)}. The weights "
-            "were left unchanged. Check the env's rewards/observations for inf/NaN and the "
-            "learning rate."
+            f"DEPO skipped a minibatch step of module {module_id!r} for {'; '.join(parts)}. Their "
+            "weights and optimizer state were left unchanged; the other members stepped. Check "
+            "the env's rewards/observations for inf/NaN and the learning rate."
         )
+        return bad
 
     @override(TorchLearner)
     def apply_gradients(self, gradients_dict: ParamDict) -> None:
         """Sets the (already clipped, checked) gradients and steps each optimizer.
 
-        A module whose gradients were not finite is not stepped at all, so NaN
-        never reaches the weights or Adam's moments.
+        Members whose gradients were not finite are left exactly as they were
+        (weights and Adam moments; Adam's step count is shared by all members of a
+        tensor and advances when any member steps), so NaN never reaches them and
+        healthy members still step. RLlib's torch LR schedulers (``_torch_lr_scheduler_classes``)
+        are created here as RLlib creates them and stepped by RLlib after the update.
         """
-        if self._lr_scheduler_classes is not None or self._grad_scalers is not None:
-            return super().apply_gradients(gradients_dict)
         for ref, grad in gradients_dict.items():
             self._params[ref].grad = grad
         for module_id, optimizer_names in self._module_optimizers.items():
-            skip = self._depo_skip_update.pop(module_id, False)
-            if skip:
-                self._depo_skipped_updates[module_id] = self._depo_skipped_updates.get(module_id, 0) + 1
-                continue
+            bad = self._depo_bad_members.pop(module_id, None)
             for optimizer_name in optimizer_names:
-                self.get_optimizer(module_id, optimizer_name).step()
+                optimizer = self.get_optimizer(module_id, optimizer_name)
+                self._ensure_lr_schedulers(module_id, optimizer_name, optimizer)
+                if bad is None:
+                    optimizer.step()
+                    continue
+                if bool(bad.all()):
+                    continue  # nobody steps: the optimizer is left exactly as it was
+                # Member k owns slice [k] of every parameter and of its Adam moments.
+                kept = [
+                    (t, t[bad].clone())
+                    for group in optimizer.param_groups
+                    for p in group["params"]
+                    for t in [p] + [v for v in optimizer.state.get(p, {}).values() if torch.is_tensor(v) and v.dim() > 0]
+                ]
+                optimizer.step()
+                with torch.no_grad():
+                    for t, old in kept:
+                        t[bad] = old
+            if bad is not None:
+                counts = self._depo_skipped_updates.setdefault(module_id, torch.zeros_like(bad, dtype=torch.long))
+                counts += bad.long()
+
+    def _ensure_lr_schedulers(self, module_id, optimizer_name, optimizer) -> None:
+        """RLlib's `TorchLearner.apply_gradients` creates the user's LR schedulers on the
+        first step; DEPO steps its optimizers itself, so it does the same."""
+        if self._lr_scheduler_classes is None:
+            return
+        if optimizer_name in self._lr_schedulers.get(module_id, {}):
+            return
+        classes = self._lr_scheduler_classes
+        if isinstance(classes, dict):
+            classes = classes[module_id]
+        self._lr_schedulers.setdefault(module_id, {})[optimizer_name] = [c(optimizer) for c in classes]
 
     @override(TorchLearner)
     def postprocess_gradients_for_module(self, *, module_id, config=None, module_gradients_dict):
@@ -466,7 +503,12 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                     logged[name] = float(values[LEARNER_METRICS.index(name)].mean())
             for name in (MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS):
                 logged[name] = float(values[LEARNER_METRICS.index(name)].mean())
-            logged[SKIPPED_UPDATES] = self._depo_skipped_updates.pop(module_id, 0)
+            # Minibatch steps each member skipped this iteration (non-finite gradients).
+            skipped = self._depo_skipped_updates.pop(module_id, None)
+            skipped = skipped.tolist() if skipped is not None else [0] * module.num_members
+            for k, n in enumerate(skipped):
+                logged[member_key(k, SKIPPED_UPDATES)] = int(n)
+            logged[SKIPPED_UPDATES] = int(sum(skipped))
             if config.use_diversity and config.fusion != "bisector":
                 beta = self.adapt_fusion_beta(module_id, values[LEARNER_METRICS.index(DIVERSITY_REWARD_MEAN)])
                 for k, b in enumerate(beta):

@@ -52,6 +52,11 @@ AGGREGATIONS = ("average", "median", "elite", "voting")
 
 def check_spaces(observation_space: gym.Space, action_space: gym.Space) -> None:
     """Raises a ValueError naming the space if DEPO cannot handle it."""
+    if action_space is None:
+        raise ValueError(
+            "DEPO found no action space: the env is probably multi-agent (its spaces are per "
+            "agent). DEPO trains single-agent tasks only; use RLlib's PPO for multi-agent envs."
+        )
     if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
         raise ValueError(
             f"DEPO needs a 1-D continuous (Box) action space; got {action_space}. "
@@ -62,8 +67,10 @@ def check_spaces(observation_space: gym.Space, action_space: gym.Space) -> None:
     if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 1:
         raise ValueError(
             f"DEPO's MLP members need a flat 1-D Box observation space; got "
-            f"{observation_space}. Flatten the observations with a gymnasium wrapper "
-            "(gymnasium.wrappers.FlattenObservation) first."
+            f"{observation_space}. Flatten the observations with RLlib's connector "
+            "(`.env_runners(env_to_module_connector=lambda env, spaces, device: "
+            "FlattenObservations())`, from ray.rllib.connectors.env_to_module) or a "
+            "gymnasium wrapper (gymnasium.wrappers.FlattenObservation)."
         )
 
 
@@ -235,20 +242,28 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
             MEMBER_INDEX_COLUMN: member,
         }
 
+    def _act_any(self, obs, mode, explore: bool = False) -> Dict[str, torch.Tensor]:
+        """`_act` on a batch ``(B, D)`` or on one observation ``(D,)`` (outputs unbatched
+        again), as RLlib's own modules accept."""
+        obs = torch.as_tensor(obs)
+        if obs.dim() == 1:
+            return {k: v[0] for k, v in self._act(obs[None], mode, explore).items()}
+        return self._act(obs, mode, explore)
+
     @override(TorchRLModule)
     def _forward_exploration(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
         with torch.no_grad():
-            return self._act(batch[Columns.OBS], self.policy_mode, explore=True)
+            return self._act_any(batch[Columns.OBS], self.policy_mode, explore=True)
 
     @override(TorchRLModule)
     def _forward_inference(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
         with torch.no_grad():
             mode = self.aggregation if self.policy_mode is None else self.policy_mode
-            return self._act(batch[Columns.OBS], mode)
+            return self._act_any(batch[Columns.OBS], mode)
 
     @override(RLModule)
     def _forward(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
-        return self._act(batch[Columns.OBS], self.aggregation if self.policy_mode is None else self.policy_mode)
+        return self._act_any(batch[Columns.OBS], self.aggregation if self.policy_mode is None else self.policy_mode)
 
     @override(RLModule)
     def _forward_train(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
