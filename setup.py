@@ -27,7 +27,7 @@ setup(
         "test": ["pytest>=7", "pytest-timeout"],
         "video": ["imageio", "imageio-ffmpeg"],  # `--video x.mp4`
     },
-    entry_points={"console_scripts": ["rllib-depo=rllib_depo.cli:main"]},
+    entry_points={"console_scripts": ["rllib-depo=rllib_depo.tools.cli:main"]},
     classifiers=[
         "Programming Language :: Python :: 3",
         "Topic :: Scientific/Engineering :: Artificial Intelligence",

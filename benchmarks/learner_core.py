@@ -15,11 +15,10 @@ figures; `benchmarks/throughput.py` measures the whole learner.
 """
 
 import argparse
+import importlib.util
 import os
 import statistics
 import time
-
-import importlib.util
 
 import torch
 

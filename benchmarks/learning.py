@@ -177,7 +177,7 @@ def make_config(env: str, variant: str, eval_every):
 
 
 def build_experiment(phase: str, env: str, variant: str):
-    from rllib_depo.experiments import Experiment
+    from rllib_depo.tools.tuned_examples import Experiment
 
     spec = PHASES[phase]
     config = make_config(env, variant, spec["eval_every"]).to_dict()
@@ -255,8 +255,8 @@ def _last_result(trial_dir: str) -> dict:
 def final_scores(trial_dir: str, episodes: int) -> dict:
     """The last checkpoint's scores: every member and aggregation (DEPO, IPPO) or the
     policy (PPO), ``episodes`` deterministic episodes each on one env copy."""
-    from rllib_depo.checkpoint_eval import CheckpointPolicy
-    from rllib_depo.depo import AGGREGATIONS, EVAL_AGGREGATIONS
+    from rllib_depo.names import AGGREGATIONS, EVAL_AGGREGATIONS
+    from rllib_depo.tools.evaluation import CheckpointPolicy
 
     ckpt = sorted(glob.glob(os.path.join(trial_dir, "checkpoint_*")))[-1]
     policy = CheckpointPolicy(ckpt, seed=10_000)  # evaluation episodes unseen in training
@@ -328,7 +328,7 @@ def jobs(phase: str):
 def worker(args) -> int:
     import ray
 
-    from rllib_depo.experiments import run_experiment, unfinished
+    from rllib_depo.tools.runner import run_experiment, unfinished
 
     phase_dir = os.path.join(args.storage, args.phase)
     ray.init(address="local", num_cpus=2 if PHASES[args.phase]["eval_every"] else 1,
@@ -452,7 +452,7 @@ def report(args) -> str:
 
 
 def plot(args) -> None:
-    from rllib_depo.plotting import plot_results
+    from rllib_depo.tools.plotting import plot_results
 
     for phase, spec in PHASES.items():
         for env in spec["envs"]:

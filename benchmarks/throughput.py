@@ -27,8 +27,8 @@ the exact bytes of the learner's parameters and optimizer state.
 import argparse
 import json
 import os
-import subprocess
 import statistics
+import subprocess
 import sys
 import threading
 import time

@@ -2,6 +2,6 @@
 
 import sys
 
-from rllib_depo.cli import main
+from rllib_depo.tools.cli import main
 
 sys.exit(main())

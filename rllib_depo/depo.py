@@ -1,7 +1,7 @@
 """Diversity-regularized Ensemble Policy Optimization (DEPO) for RLlib's new API stack.
 
 Paper: "Ensemble Policy Optimization with Diversity Regularization". Design
-decisions the paper leaves open are settled in the project's DESIGN.md.
+decisions the paper leaves open are settled in docs/design.md.
 
 One training iteration:
 
@@ -21,10 +21,7 @@ One training iteration:
 import logging
 from typing import Any, Dict, Optional
 
-import gymnasium as gym
 import numpy as np
-from typing_extensions import Self
-
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.ppo.ppo import PPO, PPOConfig
@@ -36,14 +33,13 @@ from ray.rllib.core import (
     DEFAULT_MODULE_ID,
 )
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
-from ray.rllib.env.env_context import EnvContext
 from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import (
     ALL_MODULES,
     ENV_RUNNER_RESULTS,
-    EVALUATION_RESULTS,
     ENV_RUNNER_SAMPLING_TIMER,
+    EVALUATION_RESULTS,
     LEARNER_RESULTS,
     LEARNER_UPDATE_TIMER,
     NUM_ENV_STEPS_SAMPLED_LIFETIME,
@@ -51,74 +47,31 @@ from ray.rllib.utils.metrics import (
     SYNCH_WORKER_WEIGHTS_TIMER,
     TIMERS,
 )
+from typing_extensions import Self
 
 from rllib_depo.callbacks import log_member_episode_return, unwrap_module
+from rllib_depo.names import (
+    AGGREGATIONS,
+    DEFAULT_EVALUATION_POLICIES,
+    ENSEMBLE_EVAL,
+    EPISODE_RETURN_MEAN,
+    EVAL_AGGREGATIONS,
+    EVALUATION_POLICIES,
+    FUSIONS,
+    GRAD_CLIP_SCOPES,
+    KL_REFERENCES,
+    LEARNER_PRECISIONS,
+    NUM_ENV_STEPS_SAMPLED_MEMBER,
+    OBSERVATION_FILTERS,
+    member_key,
+)
+from rllib_depo.spaces import probe_module_spaces
 
 logger = logging.getLogger(__name__)
-
-# ---- Metric keys (documented in README.md; tests import them) -----------------
-# result["learners"]["default_policy"][member_key(k, NAME)]
-TASK_LOSS = "task_loss"
-DIVERSITY_LOSS = "diversity_loss"
-VF_LOSS = "vf_loss"
-DVN_LOSS = "dvn_loss"
-KL = "kl"
-MEAN_RATIO = "mean_ratio"
-DIVERSITY_REWARD_MEAN = "diversity_reward_mean"
-OBJECTIVE_SIMILARITY = "objective_similarity"
-KL_COEFF = "kl_coeff"
-# Diagnostics, measured once per iteration before the update on every row:
-# (1/K) sum_i ||mu_k(s) - mu_i(s)||^2 against the *current* members (how far apart
-# the ensemble is, unlike the diversity reward, which is against delayed targets),
-# and the fraction of member k's action-mean components outside the executed bounds.
-MEMBER_SPREAD = "member_spread"
-MEANS_OUT_OF_BOUNDS = "means_out_of_bounds"
-# Minibatch steps skipped this iteration because a gradient was not finite: per
-# member under member_key(k, ...), summed over members without the prefix.
-SKIPPED_UPDATES = "num_skipped_updates"
-# The adapted beta of the "extra_loss" / "adaptive_bisector" fusions (Fig. 6 ablations).
-BETA = "beta"
-# Order of the per-member statistics the learner accumulates per minibatch.
-LEARNER_METRICS = [
-    TASK_LOSS,
-    DIVERSITY_LOSS,
-    VF_LOSS,
-    DVN_LOSS,
-    KL,
-    MEAN_RATIO,
-    DIVERSITY_REWARD_MEAN,
-    MEMBER_SPREAD,
-    MEANS_OUT_OF_BOUNDS,
-    OBJECTIVE_SIMILARITY,
-]
-MEMBER_LEARNER_METRICS = LEARNER_METRICS + [KL_COEFF]
-# result["env_runners"][member_key(k, ...)]
-EPISODE_RETURN_MEAN = "episode_return_mean"
-NUM_ENV_STEPS_SAMPLED_MEMBER = "num_env_steps_sampled"
-# result["evaluation"][name]["episode_return_mean"] for name in EVAL_AGGREGATIONS
-# and member_{k}. "ensemble" is the Eq. 6 average (aggregation "average").
-ENSEMBLE_EVAL = "ensemble"
-EVAL_AGGREGATIONS = (ENSEMBLE_EVAL, "median", "elite", "voting")
-AGGREGATIONS = ("average", "median", "elite", "voting")
-# What `DEPO.evaluate` may score: every member ("members") and the aggregations.
-EVALUATION_POLICIES = ("members",) + EVAL_AGGREGATIONS
-DEFAULT_EVALUATION_POLICIES = ("members", ENSEMBLE_EVAL)
-FUSIONS = ("bisector", "extra_loss", "adaptive_bisector")
-# What the KL term of the task loss measures (see `DEPOConfig.training`).
-KL_REFERENCES = ("behaviour", "own")
-# Which parameters one gradient-norm clip covers (see `DEPOConfig.training`).
-GRAD_CLIP_SCOPES = ("member", "network")
-OBSERVATION_FILTERS = ("NoFilter", "MeanStdFilter")
-LEARNER_PRECISIONS = ("fp32", "bf16")
 
 
 # `DEPOConfig.to_dict` marker: num_envs_per_env_runner was not set, it follows K.
 _FOLLOWS_K = "_num_envs_per_env_runner_follows_num_policies"
-
-
-def member_key(k: int, name: str) -> str:
-    """``member_{k}/{name}``: the key of member k's copy of a metric."""
-    return f"member_{k}/{name}"
 
 
 def elite_and_median(member_returns) -> "tuple[int, int]":
@@ -415,7 +368,7 @@ class DEPOConfig(PPOConfig):
             normalize_advantages: Standardise task advantages over the shared
                 batch and diversity advantages per member. Table 7 says False,
                 yet Table 4 shows removing normalisation drops Walker2d from
-                6179 to 1105; this project defaults to True (DESIGN.md).
+                6179 to 1105; this project defaults to True (docs/design.md §1).
             critic_on_shared_batch: Train critic k on the whole shared batch
                 instead of the rows member k collected (default False: critic k
                 estimates v_{pi_k}, Eq. 2).
@@ -669,72 +622,6 @@ class DEPOConfig(PPOConfig):
         super().validate()
 
 
-def probe_env_spaces(config: AlgorithmConfig):
-    """The (observation, action) spaces of one env copy, made the way env runners make it.
-
-    Raises a ValueError naming the env when it cannot be created.
-    """
-    if config.observation_space is not None and config.action_space is not None:
-        return config.observation_space, config.action_space
-    from ray.tune.registry import ENV_CREATOR, _global_registry
-
-    env_spec = config.env
-    ctx = EnvContext(config.env_config or {}, worker_index=0)
-    try:
-        if isinstance(env_spec, str) and _global_registry.contains(ENV_CREATOR, env_spec):
-            env = _global_registry.get(ENV_CREATOR, env_spec)(ctx)
-        elif callable(env_spec):
-            env = env_spec(ctx)
-        elif isinstance(env_spec, str):
-            env = gym.make(env_spec, **(config.env_config or {}))
-        else:
-            raise ValueError(
-                "no environment is set; call `.environment('Hopper-v5')` (a gymnasium id, "
-                "an id registered with ray.tune.register_env, or an env class)."
-            )
-    except (gym.error.Error, ValueError, TypeError, ImportError, ModuleNotFoundError) as e:
-        raise ValueError(
-            f"DEPO cannot create env {env_spec!r}: {e}. Use a registered gymnasium id "
-            "(e.g. 'Hopper-v5'; MuJoCo tasks need `pip install \"gymnasium[mujoco]\"`) or "
-            "register it with ray.tune.register_env."
-        ) from e
-    try:
-        from ray.rllib.env.multi_agent_env import MultiAgentEnv
-
-        if isinstance(getattr(env, "unwrapped", env), MultiAgentEnv) or isinstance(env, MultiAgentEnv):
-            raise ValueError(_multi_agent_message(env_spec))
-        return env.observation_space, env.action_space
-    finally:
-        env.close()
-
-
-def _multi_agent_message(env_spec) -> str:
-    return (
-        f"env {env_spec!r} is a multi-agent env: DEPO trains an ensemble of K policies for one "
-        "single-agent task (each member acting alone in its own env copies) and does not "
-        "support multi-agent envs or `.multi_agent(...)` setups. Use RLlib's PPO for "
-        "multi-agent training, or give DEPO a single-agent gymnasium.Env view of the task "
-        "(one agent acting, the others scripted or frozen)."
-    )
-
-
-def probe_module_spaces(config: AlgorithmConfig):
-    """The (observation, action) spaces DEPO's module sees: the env's, after the
-    configured env-to-module connector pieces (e.g. RLlib's ``FlattenObservations``
-    turns a Dict observation into a flat Box).
-
-    Raises a ValueError naming the env when it cannot be created or is multi-agent.
-    """
-    if config.is_multi_agent:
-        raise ValueError(_multi_agent_message(config.env))
-    obs_space, act_space = probe_env_spaces(config)
-    from ray.rllib.env import INPUT_ENV_SINGLE_SPACES, INPUT_ENV_SPACES
-
-    spaces = {INPUT_ENV_SINGLE_SPACES: (obs_space, act_space), INPUT_ENV_SPACES: (obs_space, act_space)}
-    pipeline = config.build_env_to_module_connector(spaces=spaces)
-    return pipeline.observation_space, act_space
-
-
 class DEPO(PPO):
     """Diversity-regularized Ensemble Policy Optimization (see module docstring)."""
 
@@ -746,7 +633,7 @@ class DEPO(PPO):
     @override(Algorithm)
     def setup(self, config: AlgorithmConfig) -> None:
         # Fail on an env DEPO cannot handle before any actor starts.
-        from rllib_depo.torch.depo_torch_rl_module import check_spaces
+        from rllib_depo.spaces import check_spaces
 
         check_spaces(*probe_module_spaces(self.config))
         super().setup(config)
@@ -761,7 +648,7 @@ class DEPO(PPO):
         under ``"depo_remote_env_runners"`` (worker index -> state), so that a
         restored run samples what an uninterrupted one would have.
         """
-        from rllib_depo.env_runner import REMOTE_RESUME_STATE_KEY, RESUME_STATE_KEY
+        from rllib_depo.names import REMOTE_RESUME_STATE_KEY, RESUME_STATE_KEY
 
         state = super().get_state(components, not_components=not_components, **kwargs)
         group = self.env_runner_group
@@ -790,7 +677,7 @@ class DEPO(PPO):
         """
         from ray.tune.result import TRAINING_ITERATION
 
-        from rllib_depo.env_runner import REMOTE_RESUME_STATE_KEY, RESUME_STATE_KEY
+        from rllib_depo.names import REMOTE_RESUME_STATE_KEY, RESUME_STATE_KEY
 
         super().set_state(state)
         group = self.env_runner_group
@@ -869,7 +756,7 @@ class DEPO(PPO):
             )
 
     def _log_member_steps(self, episodes) -> None:
-        from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
+        from rllib_depo.names import MEMBER_INDEX_COLUMN
 
         steps = np.zeros(self.config.num_policies, dtype=np.int64)
         for ep in episodes:

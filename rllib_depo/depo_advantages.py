@@ -1,4 +1,4 @@
-"""Learner connector piece: DEPO's advantages on the shared batch (DESIGN.md 1, steps 2-5).
+"""Learner connector piece: DEPO's advantages on the shared batch (docs/design.md §1, steps 2-5).
 
 Runs once per training iteration, before the SGD epochs, on the batch of all
 members' episodes (the shared batch, Sec. 3.2), after
@@ -28,7 +28,6 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
-
 from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
@@ -36,21 +35,17 @@ from ray.rllib.evaluation.postprocessing import Postprocessing
 from ray.rllib.utils.annotations import override
 
 from rllib_depo import objectives
-from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
-
-DIV_REWARDS = "depo_div_rewards"
-DIV_ADVANTAGES = "depo_div_advantages"
-DIV_VALUE_TARGETS = "depo_div_value_targets"
-# (N, K) bool: row b is in member k's bootstrap subset ("w/ Mask" ablation).
-BOOTSTRAP_MASK = "depo_bootstrap_mask"
-# (N, K, A) action means and log-stds of every member before this iteration's
-# update, on every row: pi_k_old of ``kl_reference="own"``.
-OLD_MEANS = "depo_old_means"
-OLD_LOG_STD = "depo_old_log_std"
-# (N, K) diagnostics before the update: member k's spread against the current
-# members, and the fraction of its mean's components outside the executed bounds.
-MEMBER_SPREAD_COLUMN = "depo_member_spread"
-OUT_OF_BOUNDS_COLUMN = "depo_means_out_of_bounds"
+from rllib_depo.names import (
+    BOOTSTRAP_MASK,
+    DIV_ADVANTAGES,
+    DIV_REWARDS,
+    DIV_VALUE_TARGETS,
+    MEMBER_INDEX_COLUMN,
+    MEMBER_SPREAD_COLUMN,
+    OLD_LOG_STD,
+    OLD_MEANS,
+    OUT_OF_BOUNDS_COLUMN,
+)
 
 
 def _kinds(x: torch.Tensor) -> str:

@@ -4,7 +4,6 @@ import pickle
 from typing import Any, Dict, List
 
 import numpy as np
-
 from ray.rllib.algorithms.ppo.ppo_learner import PPOLearner
 from ray.rllib.connectors.learner import GeneralAdvantageEstimation
 from ray.rllib.core.learner.learner import Learner
@@ -14,11 +13,8 @@ from ray.rllib.utils.numpy import convert_to_numpy
 from ray.rllib.utils.typing import ModuleID, StateDict
 
 from rllib_depo.depo_advantages import DEPOAdvantages
-from rllib_depo.env_runner import RNG_STATE_KEY, get_rng_state, set_rng_state
-
-# Names of DEPO's learner state entries (checkpoints).
-KL_COEFFS_STATE_KEY = "depo_kl_coeffs"
-FUSION_STATE_KEY = "depo_fusion"
+from rllib_depo.env_runner import get_rng_state, set_rng_state
+from rllib_depo.names import FUSION_STATE_KEY, KL_COEFFS_STATE_KEY, RNG_STATE_KEY
 
 
 class DEPOLearner(PPOLearner):

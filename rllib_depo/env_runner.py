@@ -33,19 +33,14 @@ from typing import Any, Dict, List, Optional, Tuple
 import gymnasium as gym
 import numpy as np
 import torch
-
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.checkpoints import Checkpointable
 
+from rllib_depo.names import RESUME_STATE_KEY
+
 logger = logging.getLogger(__name__)
 
-# Key of DEPO's resume state in the env runner state (and checkpoints).
-RESUME_STATE_KEY = "depo_resume"
-# Key of the remote env runners' resume states in DEPO's algorithm state.
-REMOTE_RESUME_STATE_KEY = "depo_remote_env_runners"
-# Key of the process's random generator states in DEPO's learner state.
-RNG_STATE_KEY = "depo_rng"
 _FORMAT_VERSION = 1
 
 # Attributes that describe an env rather than its progress, or that are other envs.

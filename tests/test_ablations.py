@@ -7,14 +7,13 @@ import numpy as np
 import pytest
 import torch
 from conftest import numpy_gaussian_logp, numpy_member_forward, small_depo_config
-
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.evaluation.postprocessing import Postprocessing
+
 from rllib_depo import IPPOConfig
-from rllib_depo.depo_advantages import BOOTSTRAP_MASK, DIV_ADVANTAGES, DIV_REWARDS
-from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
+from rllib_depo.names import BOOTSTRAP_MASK, DIV_ADVANTAGES, DIV_REWARDS, MEMBER_INDEX_COLUMN
 
 ENV = "Hopper-v5"
 K = 3

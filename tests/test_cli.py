@@ -12,7 +12,7 @@ import sys
 import pytest
 from conftest import checkpoint_dirs, child_env, kill_after_checkpoints
 
-from rllib_depo.cli import EXIT_USAGE, main
+from rllib_depo.tools.cli import EXIT_USAGE, main
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TUNED = os.path.join(ROOT, "tuned_examples")
@@ -57,7 +57,7 @@ def test_tuned_examples_are_what_generate_py_writes(tmp_path):
 
 @pytest.mark.parametrize("path", MUJOCO_FILES, ids=os.path.basename)
 def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, path):
-    from rllib_depo.experiments import load_experiments, prepare
+    from rllib_depo.tools.tuned_examples import load_experiments, prepare
 
     (name, spec), = load_experiments(path).items()
     env = spec["env"].split("-")[0]
@@ -218,7 +218,7 @@ def test_bad_tuned_example_is_one_clear_message(tmp_path, capsys, text, expected
 
 
 def test_config_overrides_merge_into_nested_mappings():
-    from rllib_depo.experiments import load_experiments, prepare
+    from rllib_depo.tools.tuned_examples import load_experiments, prepare
 
     path = os.path.join(TUNED, "hopper-ppo.yaml")
     ((name, spec),) = load_experiments(path).items()
@@ -229,7 +229,7 @@ def test_config_overrides_merge_into_nested_mappings():
 
 
 def test_old_style_aliases_and_nested_model_config_are_accepted(tmp_path):
-    from rllib_depo.experiments import load_experiments, prepare
+    from rllib_depo.tools.tuned_examples import load_experiments, prepare
 
     text = GOOD.replace("num_policies: 2", "num_policies: 2, num_workers: 0, lambda: 0.9, evaluation_config: {model_config: {fcnet_hiddens: [8]}}")
     path = _write(tmp_path, text)
@@ -241,7 +241,7 @@ def test_old_style_aliases_and_nested_model_config_are_accepted(tmp_path):
 
 
 def test_seed_samples_are_distinct_seeds_and_a_seed_search_conflicts(tmp_path, capsys):
-    from rllib_depo.experiments import seeded_trials
+    from rllib_depo.tools.tuned_examples import seeded_trials
 
     assert seeded_trials({"lr": 1.0}, 7, 3, "x") == ({"lr": 1.0, "seed": {"grid_search": [7, 8, 9]}}, 1)
     assert seeded_trials({}, None, 3, "x") == ({}, 3)
@@ -260,7 +260,7 @@ def test_a_second_run_into_the_same_folder_is_refused(small_run, capsys):
 def test_unfinished_trials_are_those_that_met_no_stop_criterion():
     from types import SimpleNamespace as R
 
-    from rllib_depo.experiments import unfinished
+    from rllib_depo.tools.runner import unfinished
 
     grid = [
         R(error=None, metrics={"training_iteration": 4, "env_runners": {"episode_return_mean": 1.0}}, path="/a/done"),
@@ -276,7 +276,7 @@ def test_unfinished_trials_are_those_that_met_no_stop_criterion():
 def test_progress_line_best_member_skips_members_without_episodes(capsys):
     from types import SimpleNamespace
 
-    from rllib_depo.experiments import ProgressPrinter
+    from rllib_depo.tools.runner import ProgressPrinter
 
     def line(member_returns):
         runners = {f"member_{k}/episode_return_mean": v for k, v in enumerate(member_returns)}
@@ -329,7 +329,7 @@ def test_errors_exit_2_without_traceback_in_a_real_process(tmp_path):
 def test_every_option_is_documented_in_help():
     import argparse
 
-    from rllib_depo.cli import build_parser
+    from rllib_depo.tools.cli import build_parser
 
     (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
     assert set(sub.choices) == {"train", "evaluate", "plot", "keys"}

@@ -5,9 +5,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-
 from ray import tune
 from ray.rllib.core.columns import Columns
+
 from rllib_depo import DEPO, DEPOConfig, IPPOConfig
 
 TINY = dict(train_batch_size=200, minibatch_size=100, num_epochs=1)

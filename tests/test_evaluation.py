@@ -4,7 +4,7 @@ import pytest
 from conftest import small_depo_config
 
 from rllib_depo import DEPOConfig
-from rllib_depo.depo import EPISODE_RETURN_MEAN
+from rllib_depo.names import EPISODE_RETURN_MEAN
 
 ENV = "Hopper-v5"
 K = 3

@@ -6,24 +6,25 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
-
+from conftest import small_depo_config
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
 from ray.rllib.utils.numpy import convert_to_numpy
-from conftest import small_depo_config
+
 from rllib_depo import DEPO, DEPOConfig
 from rllib_depo.callbacks import unwrap_module
-from rllib_depo.depo import (
+from rllib_depo.names import (
+    DIV_ADVANTAGES,
+    DIV_VALUE_TARGETS,
     DIVERSITY_REWARD_MEAN,
     ENSEMBLE_EVAL,
     EPISODE_RETURN_MEAN,
+    KL_COEFFS_STATE_KEY,
     MEMBER_LEARNER_METRICS,
     NUM_ENV_STEPS_SAMPLED_MEMBER,
     member_key,
 )
-from rllib_depo.depo_advantages import DIV_ADVANTAGES, DIV_VALUE_TARGETS
-from rllib_depo.depo_learner import KL_COEFFS_STATE_KEY
 
 K = 3
 
@@ -277,6 +278,7 @@ def test_ippo_trains_evaluates_members_and_aggregations_and_restores(ray_session
 
 def test_ppo_baseline_uses_the_same_networks_and_settings(ray_session):
     from ray.rllib.algorithms.ppo import PPO
+
     from rllib_depo import ppo_config_like
 
     depo = hopper_config(0, lr=3e-4, lambda_=0.95)

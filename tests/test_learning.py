@@ -10,7 +10,7 @@ import torch
 
 from rllib_depo import DEPOConfig
 from rllib_depo.callbacks import unwrap_module
-from rllib_depo.depo import ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
+from rllib_depo.names import ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
 
 THRESHOLD = 500.0
 MAX_ITERATIONS = 30  # x 2000 env steps

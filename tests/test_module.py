@@ -5,15 +5,10 @@ import numpy as np
 import pytest
 import torch
 from conftest import numpy_member_forward
-
 from ray.rllib.core.columns import Columns
-from rllib_depo.torch.depo_torch_rl_module import (
-    DVN_VALUES,
-    LOG_STD,
-    MEANS,
-    MEMBER_INDEX_COLUMN,
-    DEPOTorchRLModule,
-)
+
+from rllib_depo.names import DVN_VALUES, LOG_STD, MEANS, MEMBER_INDEX_COLUMN
+from rllib_depo.torch.depo_torch_rl_module import DEPOTorchRLModule
 
 OBS = gym.spaces.Box(-10.0, 10.0, (4,), np.float32)
 ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)

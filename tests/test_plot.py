@@ -6,9 +6,10 @@ import os
 
 import numpy as np
 import pytest
+from conftest import small_depo_config
 
-from rllib_depo.errors import UserInputError
-from rllib_depo.plotting import (
+from rllib_depo.tools.errors import UserInputError
+from rllib_depo.tools.plotting import (
     DIVERSITY,
     EVAL_ENSEMBLE,
     SIMILARITY,
@@ -18,8 +19,6 @@ from rllib_depo.plotting import (
     load_runs,
     plot_results,
 )
-
-from conftest import small_depo_config
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -199,7 +198,7 @@ def test_bad_inputs_name_the_path(tmp_path):
 
 
 def test_only_evaluation_iterations_count_as_evaluated():
-    from rllib_depo.plotting import evaluated
+    from rllib_depo.tools.plotting import evaluated
 
     ev = {"env_runners": {"episode_return_mean": 617.9}}
     # RLlib repeats iteration 40's evaluation in iteration 41's result.

@@ -16,12 +16,12 @@ import gymnasium as gym
 import pytest
 import torch
 from conftest import small_depo_config
-
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+
 from rllib_depo import DEPOConfig, ppo_config_like
+from rllib_depo.names import MEANS
 from rllib_depo.torch.depo_torch_learner import check_precision
-from rllib_depo.torch.depo_torch_rl_module import MEANS
 
 ENV = "Hopper-v5"
 K = 3

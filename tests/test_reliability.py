@@ -21,7 +21,6 @@ import numpy as np
 import pytest
 import torch
 from conftest import checkpoint_dirs, kill_after_checkpoints, small_depo_config, spawn
-
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.env.env_runner_group import EnvRunnerGroup
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -29,9 +28,14 @@ from ray.rllib.evaluation.postprocessing import Postprocessing
 from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
 from ray.rllib.utils.numpy import convert_to_numpy
 from ray.tune.registry import register_env
-from rllib_depo.depo import NUM_ENV_STEPS_SAMPLED_MEMBER, SKIPPED_UPDATES, member_key
-from rllib_depo.depo_advantages import DIV_ADVANTAGES
-from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN
+
+from rllib_depo.names import (
+    DIV_ADVANTAGES,
+    MEMBER_INDEX_COLUMN,
+    NUM_ENV_STEPS_SAMPLED_MEMBER,
+    SKIPPED_UPDATES,
+    member_key,
+)
 
 K = 3
 

@@ -11,20 +11,23 @@ import numpy as np
 import pytest
 import torch
 from conftest import numpy_member_forward, small_depo_config
-
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+
 from rllib_depo import DEPOConfig, IPPOConfig, ppo_config_like
-from rllib_depo.depo import KL, LEARNER_METRICS, MEANS_OUT_OF_BOUNDS, MEMBER_SPREAD
-from rllib_depo.depo_advantages import (
+from rllib_depo.names import (
     DIV_REWARDS,
+    KL,
+    LEARNER_METRICS,
+    MEANS_OUT_OF_BOUNDS,
+    MEMBER_SPREAD,
     MEMBER_SPREAD_COLUMN,
     OLD_LOG_STD,
     OLD_MEANS,
     OUT_OF_BOUNDS_COLUMN,
 )
-from rllib_depo.torch.depo_torch_rl_module import MEMBER_INDEX_COLUMN, action_bounds
+from rllib_depo.torch.depo_torch_rl_module import action_bounds
 
 ENV = "Hopper-v5"
 K = 3
@@ -281,7 +284,7 @@ def _filter_count(env_runner):
 def test_local_evaluation_runner_gets_the_training_filter_statistics(ray_session, tmp_path):
     """RLlib 2.61 syncs connector states to remote evaluation runners only; DEPO's
     evaluation copies them to a local one, and evaluating does not change them."""
-    from rllib_depo.checkpoint_eval import CheckpointPolicy
+    from rllib_depo.tools.evaluation import CheckpointPolicy
 
     config = (
         small_depo_config(env=ENV, k=K, batch=300)

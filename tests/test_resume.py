@@ -14,7 +14,6 @@ import textwrap
 
 import numpy as np
 import pytest
-
 from ray.rllib.core import DEFAULT_MODULE_ID
 
 pytest.importorskip("mujoco")

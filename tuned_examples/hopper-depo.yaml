@@ -33,6 +33,6 @@ hopper-depo:
     use_delayed_update: true
     use_two_side_clip: true
     # Table 7 says "Use Normalized Advantage: False", but Table 4 shows that
-    # removing normalisation drops Walker2d from 6179 to 1105; DESIGN.md keeps it.
+    # removing normalisation drops Walker2d from 6179 to 1105; docs/design.md §1 keeps it.
     normalize_advantages: true
     model_config: {fcnet_hiddens: [256, 256], fcnet_activation: relu}

@@ -1,6 +1,6 @@
 """DEPO's torch learner: TSC loss, DVN, FDM gradient fusion, per member, batched over K.
 
-Per minibatch (DESIGN.md section 1, steps 6-7), for all K members at once:
+Per minibatch (docs/design.md §1, steps 6-7), for all K members at once:
 
 - task loss: Two-side Clip surrogate (Eq. 18) of the shared batch with
   ``rho = pi_k / pi_i`` (i the row's behaviour member, Eq. 10), plus
@@ -21,7 +21,6 @@ from typing import Any, Dict
 
 import numpy as np
 import torch
-
 from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.learner.torch.torch_learner import TorchLearner
@@ -30,32 +29,33 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 
 from rllib_depo import objectives
-from rllib_depo.depo import (
+from rllib_depo.depo_learner import DEPOLearner
+from rllib_depo.names import (
     BETA,
-    DIVERSITY_LOSS,
-    DIVERSITY_REWARD_MEAN,
-    DVN_LOSS,
-    KL,
-    KL_COEFF,
-    LEARNER_METRICS,
-    MEANS_OUT_OF_BOUNDS,
-    MEMBER_SPREAD,
-    OBJECTIVE_SIMILARITY,
-    SKIPPED_UPDATES,
-    member_key,
-)
-from rllib_depo.depo_advantages import (
     BOOTSTRAP_MASK,
     DIV_ADVANTAGES,
     DIV_REWARDS,
     DIV_VALUE_TARGETS,
+    DIVERSITY_LOSS,
+    DIVERSITY_REWARD_MEAN,
+    DVN_LOSS,
+    DVN_VALUES,
+    KL,
+    KL_COEFF,
+    LEARNER_METRICS,
+    LOG_STD,
+    MEANS,
+    MEANS_OUT_OF_BOUNDS,
+    MEMBER_INDEX_COLUMN,
+    MEMBER_SPREAD,
     MEMBER_SPREAD_COLUMN,
+    OBJECTIVE_SIMILARITY,
     OLD_LOG_STD,
     OLD_MEANS,
     OUT_OF_BOUNDS_COLUMN,
+    SKIPPED_UPDATES,
+    member_key,
 )
-from rllib_depo.depo_learner import DEPOLearner
-from rllib_depo.torch.depo_torch_rl_module import DVN_VALUES, LOG_STD, MEANS, MEMBER_INDEX_COLUMN
 
 logger = logging.getLogger(__name__)
 

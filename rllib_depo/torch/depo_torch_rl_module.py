@@ -27,51 +27,24 @@ from typing import Any, Dict, List, Optional, Union
 import gymnasium as gym
 import numpy as np
 import torch
-from torch import nn
-
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.apis import InferenceOnlyAPI, ValueFunctionAPI
 from ray.rllib.core.rl_module.rl_module import RLModule
 from ray.rllib.core.rl_module.torch import TorchRLModule
 from ray.rllib.utils.annotations import override
+from torch import nn
 
 from rllib_depo import objectives
+from rllib_depo.names import (
+    AGGREGATIONS,
+    DVN_VALUES,
+    ENSEMBLE_EVAL,
+    LOG_STD,
+    MEANS,
+    MEMBER_INDEX_COLUMN,
+)
+from rllib_depo.spaces import check_spaces
 from rllib_depo.torch.ensemble_mlp import EnsembleMLP
-
-# Extra column written at sampling time: the index of the behaviour member.
-MEMBER_INDEX_COLUMN = "depo_member_index"
-# Keys of `forward_train`'s output.
-MEANS = "depo_means"
-LOG_STD = "depo_log_std"
-DVN_VALUES = "depo_dvn_values"
-
-ENSEMBLE = "ensemble"
-# Test-time aggregations (Eq. 6 and Table 3). "average" is Eq. 6 (alias "ensemble").
-AGGREGATIONS = ("average", "median", "elite", "voting")
-
-
-def check_spaces(observation_space: gym.Space, action_space: gym.Space) -> None:
-    """Raises a ValueError naming the space if DEPO cannot handle it."""
-    if action_space is None:
-        raise ValueError(
-            "DEPO found no action space: the env is probably multi-agent (its spaces are per "
-            "agent). DEPO trains single-agent tasks only; use RLlib's PPO for multi-agent envs."
-        )
-    if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
-        raise ValueError(
-            f"DEPO needs a 1-D continuous (Box) action space; got {action_space}. "
-            "Its diversity reward (Eq. 19) is the distance between Gaussian action "
-            "means, which a discrete or nested action space does not have. Use a "
-            "continuous-control env (e.g. Hopper-v5) or RLlib's PPO."
-        )
-    if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 1:
-        raise ValueError(
-            f"DEPO's MLP members need a flat 1-D Box observation space; got "
-            f"{observation_space}. Flatten the observations with RLlib's connector "
-            "(`.env_runners(env_to_module_connector=lambda env, spaces, device: "
-            "FlattenObservations())`, from ray.rllib.connectors.env_to_module) or a "
-            "gymnasium wrapper (gymnasium.wrappers.FlattenObservation)."
-        )
 
 
 def action_bounds(action_space: gym.spaces.Box, normalize_actions: bool):
@@ -150,9 +123,9 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         in inference), an aggregation name (``"ensemble"`` = ``"average"``) or a
         member index."""
         is_member = isinstance(mode, (int, np.integer)) and not isinstance(mode, bool)
-        if not (mode is None or mode == ENSEMBLE or mode in AGGREGATIONS or is_member):
+        if not (mode is None or mode == ENSEMBLE_EVAL or mode in AGGREGATIONS or is_member):
             raise ValueError(
-                f"policy mode {mode!r} is not None, one of {(ENSEMBLE,) + AGGREGATIONS} or a member index."
+                f"policy mode {mode!r} is not None, one of {(ENSEMBLE_EVAL,) + AGGREGATIONS} or a member index."
             )
         if is_member and not 0 <= int(mode) < self.num_members:
             raise ValueError(f"policy mode {mode!r}: member index must lie in [0, {self.num_members}).")
@@ -209,14 +182,14 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
             log_std = self.log_std[member]
         elif mode in ("median", "elite"):
             chosen = int((self.elite_member if mode == "elite" else self.median_member).item())
-            return self._act(obs, chosen if chosen >= 0 else ENSEMBLE, explore)
+            return self._act(obs, chosen if chosen >= 0 else ENSEMBLE_EVAL, explore)
         elif mode == "voting":
             # Table 3's Voting: the member with the highest v_i(s) acts at s.
             member = self.critic_values(obs).argmax(dim=0)
             rows = torch.arange(b, device=obs.device)
             mean = self.actor(obs)[member, rows]
             log_std = self.log_std[member]
-        elif mode in (ENSEMBLE, "average"):
+        elif mode in (ENSEMBLE_EVAL, "average"):
             # Eq. 6: average of K independent Gaussian samples (of the means when
             # deterministic), itself Gaussian with variance sum_k sigma_k^2 / K^2.
             means = self.actor(obs)

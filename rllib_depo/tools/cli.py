@@ -15,7 +15,7 @@ import os
 import sys
 from typing import List, Optional
 
-from rllib_depo.errors import UserInputError
+from rllib_depo.tools.errors import UserInputError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -122,16 +122,14 @@ def _init_ray(num_cpus: Optional[int]):
 
 
 def cmd_train(args) -> int:
-    from rllib_depo.experiments import (
+    from rllib_depo.tools.runner import (
         check_not_started,
         experiment_dir,
-        load_experiments,
-        parse_json_option,
-        prepare,
         run_experiment,
         summarize,
         unfinished,
     )
+    from rllib_depo.tools.tuned_examples import load_experiments, parse_json_option, prepare
 
     if args.checkpoint_freq < 0:
         raise UserInputError(f"--checkpoint-freq {args.checkpoint_freq} must be >= 0.")
@@ -198,8 +196,8 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from rllib_depo.checkpoint_eval import CheckpointPolicy, check_video_path
-    from rllib_depo.depo import AGGREGATIONS, EVAL_AGGREGATIONS
+    from rllib_depo.names import AGGREGATIONS, EVAL_AGGREGATIONS
+    from rllib_depo.tools.evaluation import CheckpointPolicy, check_video_path
 
     if args.episodes < 1:
         raise UserInputError(f"--episodes {args.episodes} must be >= 1.")
@@ -251,7 +249,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from rllib_depo.plotting import plot_results
+    from rllib_depo.tools.plotting import plot_results
 
     out = plot_results(args.result_dirs, args.output, title=args.title)
     print(f"learning curves written to {out}")
@@ -262,7 +260,7 @@ def cmd_keys(args) -> int:
     from ray.rllib.algorithms.algorithm import Algorithm
 
     from rllib_depo.config_keys import valid_config_keys
-    from rllib_depo.experiments import resolve_trainable
+    from rllib_depo.tools.tuned_examples import resolve_trainable
 
     cls = resolve_trainable(args.run)
     if not (isinstance(cls, type) and issubclass(cls, Algorithm)):

@@ -16,7 +16,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from rllib_depo.errors import UserInputError
+from rllib_depo.tools.errors import UserInputError
 
 _RL_MODULE_PATH = os.path.join("learner_group", "learner", "rl_module")
 
@@ -71,7 +71,7 @@ def load_checkpoint_config(path: str):
     args, _ = meta["ctor_args_and_kwargs"]
     state = args[0]
     config = AlgorithmConfig.from_state(state) if isinstance(state, dict) else state
-    from rllib_depo.experiments import check_env_exists
+    from rllib_depo.tools.tuned_examples import check_env_exists
 
     check_env_exists(config.env)  # e.g. an id registered only in the training script
     return algo_cls, config
@@ -136,7 +136,7 @@ class CheckpointPolicy:
 
     def set_policy(self, aggregation: Optional[str] = None, member: Optional[int] = None) -> str:
         """Act as ``member`` k, as ``aggregation``, or (neither) as the checkpoint's configured policy."""
-        from rllib_depo.depo import AGGREGATIONS
+        from rllib_depo.names import AGGREGATIONS
 
         if not self.is_depo:
             if aggregation is not None or member is not None:

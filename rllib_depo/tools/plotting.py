@@ -32,14 +32,15 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from rllib_depo.depo import (
+from rllib_depo.names import (
     DIVERSITY_REWARD_MEAN,
     ENSEMBLE_EVAL,
     EPISODE_RETURN_MEAN,
+    MEMBER_RETURN_KEY,
     OBJECTIVE_SIMILARITY,
     member_key,
 )
-from rllib_depo.errors import UserInputError
+from rllib_depo.tools.errors import UserInputError
 
 # Tune / RLlib result keys (new API stack).
 STEPS = "num_env_steps_sampled_lifetime"
@@ -246,10 +247,6 @@ def evaluated(result: dict) -> bool:
     if not interval or EVALUATION not in result:
         return False
     return int(result.get("training_iteration", 0)) % int(interval) == 0
-
-
-# `env_runners` keys of the members' training returns: member_{k}/episode_return_mean.
-MEMBER_RETURN_KEY = re.compile(r"^member_(\d+)/" + re.escape(EPISODE_RETURN_MEAN) + "$")
 
 
 def _row_reduce(a: np.ndarray, fn) -> np.ndarray:
