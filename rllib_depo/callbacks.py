@@ -1,9 +1,21 @@
-"""Env-runner callback: per-member episode returns (``member_{k}/episode_return_mean``)."""
+"""Env-runner callbacks: per-member episode returns and env steps.
+
+``member_{k}/episode_return_mean`` and ``member_{k}/num_env_steps_sampled`` under
+``result["env_runners"]``, logged while members act on their own env copies
+(training sampling), not during evaluation.
+"""
 
 import math
 
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
+
+from rllib_depo.names import (
+    EPISODE_RETURN_MEAN,
+    MEMBER_INDEX_COLUMN,
+    NUM_ENV_STEPS_SAMPLED_MEMBER,
+    member_key,
+)
 
 
 def unwrap_module(module):
@@ -20,10 +32,24 @@ def log_member_episode_return(*, episode, env_runner, metrics_logger, env_index,
     with the same smoothing window as RLlib's ``episode_return_mean``.
     """
     module = unwrap_module(rl_module)
-    if getattr(module, "policy_mode", "n/a") is not None or not hasattr(module, "num_members"):
+    if getattr(module, "policy_mode", "n/a") is not None or not hasattr(module, "num_policies"):
         return
     ret = episode.get_return() + sum(c.get_return() for c in kwargs.get("prev_episode_chunks") or [])
     config = env_runner.config
     window = max(1, int(math.ceil(config.metrics_num_episodes_for_smoothing / (config.num_env_runners or 1))))
-    member = env_index % module.num_members
-    metrics_logger.log_value(f"member_{member}/episode_return_mean", ret, window=window)
+    member = env_index % module.num_policies
+    metrics_logger.log_value(member_key(member, EPISODE_RETURN_MEAN), ret, window=window)
+
+
+def log_member_steps(*, env_runner, metrics_logger, samples, **kwargs):
+    """``on_sample_end``: the env steps each member sampled in this iteration (summed
+    over env runners), from the behaviour-member column of each episode chunk."""
+    module = unwrap_module(env_runner.module)
+    if getattr(module, "policy_mode", "n/a") is not None or not hasattr(module, "num_policies"):
+        return
+    steps = [0] * module.num_policies
+    for episode in samples:
+        if len(episode) > 0:
+            steps[int(episode.get_extra_model_outputs(MEMBER_INDEX_COLUMN, indices=0))] += len(episode)
+    for k, n in enumerate(steps):
+        metrics_logger.log_value(member_key(k, NUM_ENV_STEPS_SAMPLED_MEMBER), n, reduce="sum", clear_on_reduce=True)

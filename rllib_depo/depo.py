@@ -33,23 +33,14 @@ from ray.rllib.core import (
     DEFAULT_MODULE_ID,
 )
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
-from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import (
-    ALL_MODULES,
     ENV_RUNNER_RESULTS,
-    ENV_RUNNER_SAMPLING_TIMER,
     EVALUATION_RESULTS,
-    LEARNER_RESULTS,
-    LEARNER_UPDATE_TIMER,
-    NUM_ENV_STEPS_SAMPLED_LIFETIME,
-    NUM_MODULE_STEPS_TRAINED_LIFETIME,
-    SYNCH_WORKER_WEIGHTS_TIMER,
-    TIMERS,
 )
 from typing_extensions import Self
 
-from rllib_depo.callbacks import log_member_episode_return, unwrap_module
+from rllib_depo.callbacks import log_member_episode_return, log_member_steps, unwrap_module
 from rllib_depo.names import (
     AGGREGATIONS,
     DEFAULT_EVALUATION_POLICIES,
@@ -61,9 +52,8 @@ from rllib_depo.names import (
     GRAD_CLIP_SCOPES,
     KL_REFERENCES,
     LEARNER_PRECISIONS,
-    NUM_ENV_STEPS_SAMPLED_MEMBER,
     OBSERVATION_FILTERS,
-    member_key,
+    REMOTE_RESUME_STATE_KEY,
 )
 from rllib_depo.spaces import probe_module_spaces
 
@@ -147,8 +137,9 @@ class DEPOConfig(PPOConfig):
         self.num_epochs = 20
         # One env copy per member unless set: see `num_envs_per_env_runner`.
         self._num_envs_per_env_runner_user = None
-        # Per-member episode returns.
+        # Per-member episode returns and env steps.
         self.callbacks_on_episode_end = [log_member_episode_return]
+        self.callbacks_on_sample_end = [log_member_steps]
         # Env runners whose checkpointed state resumes sampling exactly (RNGs, env
         # state, in-progress episodes; rllib_depo/env_runner.py).
         # `.env_runners(env_runner_cls=...)` replaces it.
@@ -311,14 +302,18 @@ class DEPOConfig(PPOConfig):
         return pipeline
 
     @override(AlgorithmConfig)
-    def callbacks(self, *args, on_episode_end=NotProvided, **kwargs) -> Self:
-        super().callbacks(*args, on_episode_end=on_episode_end, **kwargs)
-        # Keep DEPO's per-member return logging next to the user's callbacks.
-        fns = self.callbacks_on_episode_end
-        fns = [] if fns is None else (list(fns) if isinstance(fns, (list, tuple)) else [fns])
-        if log_member_episode_return not in fns:
-            fns.insert(0, log_member_episode_return)
-        self.callbacks_on_episode_end = fns
+    def callbacks(self, *args, on_episode_end=NotProvided, on_sample_end=NotProvided, **kwargs) -> Self:
+        super().callbacks(*args, on_episode_end=on_episode_end, on_sample_end=on_sample_end, **kwargs)
+        # Keep DEPO's per-member logging first, next to the user's callbacks.
+        for attr, fn in (
+            ("callbacks_on_episode_end", log_member_episode_return),
+            ("callbacks_on_sample_end", log_member_steps),
+        ):
+            fns = getattr(self, attr)
+            fns = [] if fns is None else (list(fns) if isinstance(fns, (list, tuple)) else [fns])
+            if fn not in fns:
+                fns.insert(0, fn)
+            setattr(self, attr, fns)
         return self
 
     @override(PPOConfig)
@@ -648,21 +643,13 @@ class DEPO(PPO):
         under ``"depo_remote_env_runners"`` (worker index -> state), so that a
         restored run samples what an uninterrupted one would have.
         """
-        from rllib_depo.names import REMOTE_RESUME_STATE_KEY, RESUME_STATE_KEY
+        from rllib_depo.env_runner import remote_resume_states
 
         state = super().get_state(components, not_components=not_components, **kwargs)
-        group = self.env_runner_group
-        if (
-            self._check_component(REMOTE_RESUME_STATE_KEY, components, not_components)
-            and group is not None
-            and group.num_remote_env_runners() > 0
-        ):
-            # (worker index = actor id in the group.)
-            results = group.foreach_env_runner(
-                lambda r: (r.worker_index, r.get_state(components=RESUME_STATE_KEY).get(RESUME_STATE_KEY)),
-                local_env_runner=False,
-            )
-            state[REMOTE_RESUME_STATE_KEY] = {i: s for i, s in results if s is not None}
+        if self._check_component(REMOTE_RESUME_STATE_KEY, components, not_components):
+            remote = remote_resume_states(self.env_runner_group)
+            if remote is not None:
+                state[REMOTE_RESUME_STATE_KEY] = remote
         return state
 
     @override(Algorithm)
@@ -677,33 +664,12 @@ class DEPO(PPO):
         """
         from ray.tune.result import TRAINING_ITERATION
 
-        from rllib_depo.names import REMOTE_RESUME_STATE_KEY, RESUME_STATE_KEY
+        from rllib_depo.env_runner import restore_remote_resume_states
 
         super().set_state(state)
-        group = self.env_runner_group
         # A whole algorithm state (checkpoint) or one with remote runner states.
-        if (
-            group is not None
-            and group.num_remote_env_runners() > 0
-            and (REMOTE_RESUME_STATE_KEY in state or TRAINING_ITERATION in state)
-        ):
-            remote = state.get(REMOTE_RESUME_STATE_KEY) or {}
-            ids = set(group.healthy_worker_ids())
-            for i in sorted(ids & set(remote)):
-                group.foreach_env_runner(
-                    lambda r, _s=remote[i]: r.set_state({RESUME_STATE_KEY: _s}),
-                    remote_worker_ids=[i],
-                    local_env_runner=False,
-                )
-            missing = sorted(ids - set(remote))
-            if missing:
-                logger.warning(
-                    "DEPO restore: the checkpoint holds no env state for remote env runner(s) %s "
-                    "(it has %d; saved with fewer remote runners or without DEPOEnvRunner); they "
-                    "start new episodes, so training will not repeat an uninterrupted run exactly.",
-                    missing,
-                    len(remote),
-                )
+        if REMOTE_RESUME_STATE_KEY in state or TRAINING_ITERATION in state:
+            restore_remote_resume_states(self.env_runner_group, state.get(REMOTE_RESUME_STATE_KEY) or {})
         if COMPONENT_LEARNER_GROUP in state:
             weights = self.learner_group.get_weights()
 
@@ -713,59 +679,6 @@ class DEPO(PPO):
             for group in (self.env_runner_group, self.eval_env_runner_group):
                 if group is not None:
                     group.foreach_env_runner(load, local_env_runner=group.local_env_runner is not None)
-
-    @override(PPO)
-    def training_step(self) -> None:
-        """Sample (each member on its own env copies), update on the shared batch, sync."""
-        with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
-            episodes, env_runner_results = synchronous_parallel_sample(
-                worker_set=self.env_runner_group,
-                max_env_steps=self.config.total_train_batch_size,
-                sample_timeout_s=self.config.sample_timeout_s,
-                _uses_new_env_runners=True,
-                _return_metrics=True,
-            )
-            if not episodes:
-                return
-            self.metrics.aggregate(env_runner_results, key=ENV_RUNNER_RESULTS)
-            self._log_member_steps(episodes)
-
-        with self.metrics.log_time((TIMERS, LEARNER_UPDATE_TIMER)):
-            learner_results = self.learner_group.update(
-                episodes=episodes,
-                timesteps={
-                    NUM_ENV_STEPS_SAMPLED_LIFETIME: self.metrics.peek(
-                        (ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME)
-                    ),
-                    NUM_MODULE_STEPS_TRAINED_LIFETIME: self.metrics.peek(
-                        (LEARNER_RESULTS, ALL_MODULES, NUM_MODULE_STEPS_TRAINED_LIFETIME), default=0
-                    ),
-                },
-                num_epochs=self.config.num_epochs,
-                minibatch_size=self.config.minibatch_size,
-                shuffle_batch_per_epoch=self.config.shuffle_batch_per_epoch,
-            )
-            self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
-
-        with self.metrics.log_time((TIMERS, SYNCH_WORKER_WEIGHTS_TIMER)):
-            modules_to_update = set(learner_results[0].keys()) - {ALL_MODULES}
-            self.env_runner_group.sync_weights(
-                from_worker_or_learner_group=self.learner_group,
-                policies=modules_to_update,
-                inference_only=True,
-            )
-
-    def _log_member_steps(self, episodes) -> None:
-        from rllib_depo.names import MEMBER_INDEX_COLUMN
-
-        steps = np.zeros(self.config.num_policies, dtype=np.int64)
-        for ep in episodes:
-            if len(ep) > 0:
-                steps[int(ep.get_extra_model_outputs(MEMBER_INDEX_COLUMN, indices=0))] += len(ep)
-        for k, n in enumerate(steps):
-            self.metrics.log_value(
-                (ENV_RUNNER_RESULTS, member_key(k, NUM_ENV_STEPS_SAMPLED_MEMBER)), int(n), window=1
-            )
 
     # ---- evaluation: the Eq. 6 ensemble and every member ---------------------
 

@@ -178,7 +178,7 @@ class DEPOAdvantages(ConnectorV2):
         else:
             mask = torch.ones_like(rewards, dtype=torch.bool)
         rows = torch.arange(obs.shape[0], device=device)
-        k = module.num_members
+        k = module.num_policies
         # (N, K): rows whose statistics member k's advantages are standardised over.
         own = member[:, None] == torch.arange(k, device=device)[None, :]
         stats_mask = (mask[:, None] & own) if not self.use_data_sharing else mask[:, None].expand(-1, k)

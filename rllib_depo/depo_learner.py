@@ -23,7 +23,8 @@ class DEPOLearner(PPOLearner):
     The learner connector is PPO's with ``GeneralAdvantageEstimation`` replaced
     by `DEPOAdvantages` (behaviour-critic GAE, diversity rewards, DVN GAE).
     One KL coefficient per member (start ``kl_coeff``, 1.0 in Table 7) is adapted
-    once per iteration with PPO's rule against ``kl_target``, and checkpointed.
+    once per iteration with PPO's rule against ``kl_target`` (PPO's per-module hook,
+    `_update_module_kl_coeff`), and checkpointed.
     """
 
     @override(PPOLearner)
@@ -57,7 +58,9 @@ class DEPOLearner(PPOLearner):
             )
         )
         self.depo_diversity_history: Dict[ModuleID, List[np.ndarray]] = LambdaDefaultDict(lambda module_id: [])
-        self.depo_kl_coeffs: Dict[ModuleID, Any] = LambdaDefaultDict(
+        # PPO's per-module KL coefficients, one per member here: a (K,) tensor each,
+        # adapted by `_update_module_kl_coeff` (PPO's hook) and checkpointed.
+        self.curr_kl_coeffs_per_module: Dict[ModuleID, Any] = LambdaDefaultDict(
             lambda module_id: self._get_tensor_variable(
                 np.full(
                     self.config.get_config_for_module(module_id).num_policies,
@@ -75,7 +78,7 @@ class DEPOLearner(PPOLearner):
             # exact resume with remote learners; see `rllib_depo.env_runner`.
             state[RNG_STATE_KEY] = pickle.dumps(get_rng_state())
         state[KL_COEFFS_STATE_KEY] = {
-            mid: convert_to_numpy(self.depo_kl_coeffs[mid]) for mid in self.module.keys()
+            mid: convert_to_numpy(self.curr_kl_coeffs_per_module[mid]) for mid in self.module.keys()
         }
         state[FUSION_STATE_KEY] = {
             mid: {
@@ -92,7 +95,8 @@ class DEPOLearner(PPOLearner):
         if RNG_STATE_KEY in state:
             set_rng_state(pickle.loads(state[RNG_STATE_KEY]))
         for mid, coeffs in state.get(KL_COEFFS_STATE_KEY, {}).items():
-            self._set_kl_coeffs(mid, coeffs)
+            coeffs = np.asarray(coeffs, dtype=np.float32)
+            self.curr_kl_coeffs_per_module[mid].data.copy_(self._get_tensor_variable(coeffs))
         for mid, fusion in state.get(FUSION_STATE_KEY, {}).items():
             self.depo_betas[mid] = np.array(fusion["beta"], dtype=np.float32)
             self.depo_diversity_history[mid] = [np.array(h) for h in fusion["diversity_history"]]
@@ -120,5 +124,3 @@ class DEPOLearner(PPOLearner):
         del history[: max(0, len(history) - config.beta_window)]
         self.depo_betas[module_id] = beta
         return beta
-    def _set_kl_coeffs(self, module_id: ModuleID, coeffs: np.ndarray) -> None:
-        raise NotImplementedError

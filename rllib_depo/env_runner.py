@@ -334,3 +334,44 @@ class DEPOEnvRunner(SingleAgentEnvRunner):
         self._done_episodes_for_metrics = episodes["done_for_metrics"]
         self._cached_to_module = episodes["cached_to_module"]
         self._shared_data = episodes["shared_data"]
+
+
+# ---- remote env runners' resume states (in DEPO's algorithm state) ---------------
+
+
+def remote_resume_states(group) -> Optional[Dict[int, bytes]]:
+    """Worker index -> resume state of every remote env runner of ``group`` (None without
+    remote runners). RLlib checkpoints the local env runner only; `DEPO.get_state` keeps
+    these under ``REMOTE_RESUME_STATE_KEY`` so a restored run samples what an
+    uninterrupted one would have."""
+    if group is None or group.num_remote_env_runners() == 0:
+        return None
+    # (worker index = actor id in the group.)
+    results = group.foreach_env_runner(
+        lambda r: (r.worker_index, r.get_state(components=RESUME_STATE_KEY).get(RESUME_STATE_KEY)),
+        local_env_runner=False,
+    )
+    return {i: s for i, s in results if s is not None}
+
+
+def restore_remote_resume_states(group, remote: Dict[int, bytes]) -> None:
+    """Gives every healthy remote env runner of ``group`` its saved resume state; warns
+    about runners the state has none for (they start new episodes)."""
+    if group is None or group.num_remote_env_runners() == 0:
+        return
+    ids = set(group.healthy_worker_ids())
+    for i in sorted(ids & set(remote)):
+        group.foreach_env_runner(
+            lambda r, _s=remote[i]: r.set_state({RESUME_STATE_KEY: _s}),
+            remote_worker_ids=[i],
+            local_env_runner=False,
+        )
+    missing = sorted(ids - set(remote))
+    if missing:
+        logger.warning(
+            "DEPO restore: the checkpoint holds no env state for remote env runner(s) %s "
+            "(it has %d; saved with fewer remote runners or without DEPOEnvRunner); they "
+            "start new episodes, so training will not repeat an uninterrupted run exactly.",
+            missing,
+            len(remote),
+        )

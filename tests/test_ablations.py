@@ -13,7 +13,13 @@ from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.evaluation.postprocessing import Postprocessing
 
 from rllib_depo import IPPOConfig
-from rllib_depo.names import BOOTSTRAP_MASK, DIV_ADVANTAGES, DIV_REWARDS, MEMBER_INDEX_COLUMN
+from rllib_depo.names import (
+    BOOTSTRAP_MASK,
+    DIV_ADVANTAGES,
+    DIV_REWARDS,
+    MEMBER_INDEX_COLUMN,
+    TASK_LOSS,
+)
 
 ENV = "Hopper-v5"
 K = 3
@@ -41,7 +47,7 @@ def losses(learner, batch):
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
     fwd = module.forward_train(batch)
     task = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
-    div = learner._depo_div_loss.pop(DEFAULT_MODULE_ID)
+    div = learner._depo_minibatch[DEFAULT_MODULE_ID].div_loss
     return task, div
 
 
@@ -152,9 +158,9 @@ def test_two_side_clip_switch_changes_only_the_surrogate(tsc):
     batch = shared_batch(learner, eps)
     with torch.no_grad():  # move member 1 so that ratios leave the clip range
         module.actor.net[-1].bias[1] += 0.8
-    learner._depo_metric_sums.clear()
+    learner._depo_iteration.clear()
     losses(learner, batch)
-    task_loss = learner._depo_metric_sums[DEFAULT_MODULE_ID][0].numpy()
+    task_loss = learner._depo_iteration[DEFAULT_MODULE_ID].sums[TASK_LOSS].numpy()
     obs, act = batch[Columns.OBS].numpy(), batch[Columns.ACTIONS].numpy()
     valid = batch[Columns.LOSS_MASK].numpy().astype(bool)
     adv = batch[Postprocessing.ADVANTAGES].numpy()
@@ -182,7 +188,6 @@ def test_adaptive_fusions_combine_gradients_as_the_paper_says(fusion):
     task, div = losses(learner, batch)
     g_t = torch.autograd.grad(task, params, retain_graph=True)
     g_d = torch.autograd.grad(div, params, retain_graph=True)
-    learner._depo_div_loss[DEFAULT_MODULE_ID] = div
     grads = learner.compute_gradients({DEFAULT_MODULE_ID: task})
     beta = 0.3
     for k in range(K):

@@ -79,7 +79,7 @@ def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, pa
     try:
         module = algo.get_module()
         if exp.run in ("DEPO", "IPPO"):
-            assert module.num_members == 5
+            assert module.num_policies == 5
             assert config.tau == 0.005
         else:
             assert exp.run == "PPO"
@@ -167,17 +167,86 @@ def test_resume_continues_a_killed_training_run_from_its_checkpoint(tmp_path):
     kill_after_checkpoints([sys.executable, "-m", "rllib_depo", *args], exp_dir, 2)
     killed_at = len(checkpoint_dirs(exp_dir))
     assert killed_at < 4
-    code, out, err = run_cli(*args, "--resume")
+    code, out, err = run_cli(*args, "--resume", timeout=400)
     assert code == 0, err[-3000:]
     assert "Resuming inverted-pendulum-depo" in out
     assert re.search(r"iter\s+4\b", out), out  # progress lines after the restore too
+    if "experiment state is unreadable" in out:
+        # Killed while Tune wrote its state: said plainly, and the restart does not hang.
+        assert "restarts every trial of this experiment from iteration 1" in out
+        return
     (trial,) = glob.glob(str(exp_dir / "DEPO_*"))
     with open(os.path.join(trial, "result.json")) as f:
         rows = [json.loads(l) for l in f if l.strip()]
-    # After the restore the trial went on from its checkpoint (iteration >= 2) up to 4.
     restarts = [r["training_iteration"] for r in rows if r["iterations_since_restore"] == 1]
-    assert restarts[0] == 1 and len(restarts) == 2 and restarts[1] >= 2, restarts
+    if "restarts from iteration 1" in out:  # state saved before any checkpoint: said plainly
+        assert restarts == [1, 1], restarts
+    else:  # the trial went on from its checkpoint (iteration >= 2) up to 4
+        assert restarts[0] == 1 and len(restarts) == 2 and restarts[1] >= 2, restarts
     assert rows[-1]["training_iteration"] == 4
+
+
+def _copy_run(small_run, tmp_path):
+    import shutil
+
+    src = small_run[0] / "inverted-pendulum-depo"
+    dst = tmp_path / "inverted-pendulum-depo"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_resume_says_which_checkpoint_a_trial_continues_from_when_tunes_state_is_stale(small_run, tmp_path):
+    """Tune's state saved before the newest checkpoint was registered: said, not silent."""
+    from ray.tune.experiment.trial import Trial
+    from ray.tune.utils.serialization import TuneFunctionEncoder
+
+    from rllib_depo.tools.runner import check_resume_state
+
+    exp_dir = _copy_run(small_run, tmp_path)
+    assert check_resume_state(str(exp_dir)) == []  # a clean run: nothing to say
+    (state_file,) = glob.glob(str(exp_dir / "experiment_state-*.json"))
+    with open(state_file) as f:
+        state = json.load(f)
+    (trial_dir,) = glob.glob(str(exp_dir / "DEPO_*"))
+    os.makedirs(os.path.join(trial_dir, "checkpoint_000001"))  # a newer complete checkpoint on disk
+    for name in ("rllib_checkpoint.json", "algorithm_state.pkl"):
+        open(os.path.join(trial_dir, "checkpoint_000001", name), "w").close()
+    notes = check_resume_state(str(exp_dir))
+    assert len(notes) == 1 and "continues from checkpoint_000000" in notes[0] and "checkpoint_000001" in notes[0]
+    # Tune's state registered no checkpoint at all: the trial restarts, and says so.
+    trial_json, runtime = state["trial_data"][0]
+    trial = Trial.from_json_state(trial_json, stub=True)
+    trial.storage.current_checkpoint_index = -1
+    state["trial_data"][0] = [trial.get_json_state()[0], runtime]
+    with open(state_file, "w") as f:
+        json.dump(state, f, cls=TuneFunctionEncoder)
+    (note,) = check_resume_state(str(exp_dir))
+    assert "restarts from iteration 1" in note
+
+
+def test_resume_with_an_unreadable_tune_state_says_so_and_does_not_hang(small_run, tmp_path):
+    import shutil
+
+    from rllib_depo.tools.runner import check_resume_state
+
+    exp_dir = _copy_run(small_run, tmp_path)
+    (state_file,) = glob.glob(str(exp_dir / "experiment_state-*.json"))
+    # An older readable state and an empty newest one: the empty one is moved aside.
+    older = state_file.replace("experiment_state-", "experiment_state-0000-")
+    shutil.copy(state_file, older)
+    open(state_file, "w").close()
+    notes = check_resume_state(str(exp_dir))
+    assert "moved it aside" in notes[0] and os.path.exists(state_file + ".unreadable")
+    # Nothing readable: Tune restarts the experiment, with the file's config, and says so.
+    os.remove(older)
+    os.replace(state_file + ".unreadable", state_file)
+    code, out, err = run_cli(
+        "train", "file", SMALL, "--stop", '{"training_iteration": 1}', "--storage-path", str(tmp_path),
+        "--num-cpus", "2", "--resume", timeout=300,
+    )
+    assert code == 0, err[-3000:]
+    assert "experiment state is unreadable" in out and "restarts every trial" in out, out
+    assert re.search(r"iter\s+1\b", out), out
 
 
 # ---- bad input: one message, exit status 2, before Ray starts -----------------

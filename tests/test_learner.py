@@ -116,7 +116,7 @@ def test_one_update_moves_every_member_and_targets_by_tau():
     cfg, learner, runner, episodes = build(k=3, batch=600, tau=tau)
     module = module_of(learner)
     before = {n: p.detach().clone() for n, p in module.named_parameters()}
-    coeffs_before = learner.depo_kl_coeffs[DEFAULT_MODULE_ID].detach().clone().numpy()
+    coeffs_before = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].detach().clone().numpy()
     results = learner.update(episodes=copy.deepcopy(episodes), num_epochs=2, minibatch_size=300)
     after = {n: p.detach().clone() for n, p in module.named_parameters()}
     for name, p in after.items():
@@ -130,7 +130,7 @@ def test_one_update_moves_every_member_and_targets_by_tau():
         torch.testing.assert_close(t.detach(), ref, rtol=1e-6, atol=1e-7)
     # PPO's adaptive-KL rule, per member.
     stats = results[DEFAULT_MODULE_ID]
-    coeffs_after = learner.depo_kl_coeffs[DEFAULT_MODULE_ID].detach().numpy()
+    coeffs_after = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].detach().numpy()
     for k in range(3):
         kl = float(stats[member_key(k, KL)].peek())
         factor = 1.5 if kl > 2 * cfg.kl_target else (0.5 if kl < 0.5 * cfg.kl_target else 1.0)
@@ -154,7 +154,7 @@ def test_critic_k_learns_only_from_the_rows_member_k_collected(setup):
     def critic_grads(b):
         fwd = module.forward_train(b)
         loss = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=b, fwd_out=fwd)
-        learner._depo_div_loss.clear()
+        learner._depo_minibatch.clear()
         return torch.autograd.grad(loss, list(module.critic.parameters()))
 
     ref = critic_grads(batch)
@@ -181,10 +181,10 @@ def test_actor_gradient_is_the_eq20_fusion_of_task_and_diversity_gradients(setup
     actor = list(module.actor.parameters()) + [module.log_std]
     fwd = module.forward_train(batch)
     task = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
-    div = learner._depo_div_loss[DEFAULT_MODULE_ID]
+    div = learner._depo_minibatch[DEFAULT_MODULE_ID].div_loss
     g_t = torch.cat([g.reshape(3, -1) for g in torch.autograd.grad(task, actor, retain_graph=True)], 1).double().numpy()
     g_d = torch.cat([g.reshape(3, -1) for g in torch.autograd.grad(div, actor, retain_graph=True)], 1).double().numpy()
-    grads = learner.compute_gradients({DEFAULT_MODULE_ID: task})
+    grads = learner.postprocess_gradients(learner.compute_gradients({DEFAULT_MODULE_ID: task}))
     fused = torch.cat([grads[p].reshape(3, -1) for p in actor], 1).double().numpy()
     for k in range(3):
         ref = _numpy_fuse(g_t[k], g_d[k])

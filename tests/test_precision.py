@@ -59,7 +59,7 @@ def _gradients(learner, episodes):
     with learner._autocast():
         fwd = module.forward_train(batch)
         task = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
-    div = learner._depo_div_loss.pop(DEFAULT_MODULE_ID)
+    div = learner._depo_minibatch.pop(DEFAULT_MODULE_ID).div_loss
     actor = list(module.actor.parameters()) + [module.log_std]
     g_t = torch.cat([g.reshape(K, -1) for g in torch.autograd.grad(task, actor, retain_graph=True)], 1)
     g_d = torch.cat([g.reshape(K, -1) for g in torch.autograd.grad(div, actor)], 1)

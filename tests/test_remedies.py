@@ -19,7 +19,6 @@ from rllib_depo import DEPOConfig, IPPOConfig, ppo_config_like
 from rllib_depo.names import (
     DIV_REWARDS,
     KL,
-    LEARNER_METRICS,
     MEANS_OUT_OF_BOUNDS,
     MEMBER_SPREAD,
     MEMBER_SPREAD_COLUMN,
@@ -64,15 +63,14 @@ def numpy_kl(mu_p, ls_p, mu_q, ls_q):
 
 
 def loss_stats(learner, batch):
-    """Per-member statistics (num metrics without similarity, K) of one loss call."""
+    """Per-member statistics (metric name -> (K,)) of one loss call."""
     module = module_of(learner)
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
-    learner._depo_metric_sums.clear()
-    learner._depo_num_minibatches.clear()
+    learner._depo_iteration.clear()
     fwd = module.forward_train(batch)
     learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
-    learner._depo_div_loss.clear()
-    return learner._depo_metric_sums[DEFAULT_MODULE_ID].numpy()
+    learner._depo_minibatch.clear()
+    return {name: v.numpy() for name, v in learner._depo_iteration[DEFAULT_MODULE_ID].sums.items()}
 
 
 def perturb_actor(module, scale=0.05, seed=1):
@@ -115,7 +113,7 @@ def test_kl_to_behaviour_and_to_own_old_policy_match_numpy():
     np.testing.assert_allclose(own_batch[OLD_LOG_STD].numpy()[0], old_ls, rtol=0, atol=0)
 
     # Before any step the own-policy KL is 0; after a step both KLs follow numpy.
-    kl_row = LEARNER_METRICS.index(KL)
+    kl_row = KL
     assert np.abs(loss_stats(own_learner, own_batch)[kl_row]).max() < 1e-6
     for learner in (own_learner, behaviour_learner):
         perturb_actor(module_of(learner))
@@ -229,7 +227,7 @@ def _gradients(scope, grad_clip, episodes=None):
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
     fwd = module.forward_train(batch)
     loss = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
-    grads = learner.compute_gradients({DEFAULT_MODULE_ID: loss})
+    grads = learner.postprocess_gradients(learner.compute_gradients({DEFAULT_MODULE_ID: loss}))
     nets = {
         "actor": list(module.actor.parameters()) + [module.log_std],
         "critic": list(module.critic.parameters()),

@@ -223,7 +223,7 @@ def cmd_evaluate(args) -> int:
         if args.aggregation == "all":
             if not policy.is_depo:
                 raise UserInputError("--aggregation all applies to DEPO / IPPO ensembles.")
-            runs = member_runs or [policy.run(args.episodes, member=k, explore=args.explore) for k in range(policy.num_members)]
+            runs = member_runs or [policy.run(args.episodes, member=k, explore=args.explore) for k in range(policy.num_policies)]
             runs += [policy.run(args.episodes, aggregation=a, explore=args.explore) for a in AGGREGATIONS]
         else:
             runs = [policy.run(args.episodes, args.aggregation, args.member, args.explore)]
@@ -273,12 +273,31 @@ def cmd_keys(args) -> int:
     return EXIT_OK
 
 
+# The library names its parameters; the command line names its flags.
+_FLAG_TERMS = (
+    ("num_episodes=", "--episodes "),
+    ("member=", "--member "),
+    ("aggregation=", "--aggregation "),
+    ("an aggregation or a member applies", "--aggregation and --member apply"),
+    ("video path ", "--video "),
+    ("an .mp4 video needs", "--video *.mp4 needs"),
+    ("recording a video: ", "--video: "),
+)
+
+
+def in_flag_terms(message: str) -> str:
+    """A library message about a parameter, in terms of this command's flags."""
+    for param, flag in _FLAG_TERMS:
+        message = message.replace(param, flag)
+    return message
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except UserInputError as e:
-        print(f"rllib-depo {args.command}: error: {e}", file=sys.stderr)
+        print(f"rllib-depo {args.command}: error: {in_flag_terms(str(e))}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"rllib-depo {args.command}: interrupted; `rllib-depo train ... --resume` continues a training run.", file=sys.stderr)

@@ -90,7 +90,7 @@ class CheckpointPolicy:
         self.path = os.path.abspath(os.path.expanduser(path))
         self.algo_cls, config = load_checkpoint_config(self.path)
         self.is_depo = issubclass(self.algo_cls, DEPO)
-        self.num_members = int(config.num_policies) if self.is_depo else 1
+        self.num_policies = int(config.num_policies) if self.is_depo else 1
         # The evaluation config (its overrides applied, in_evaluation set): e.g. an
         # observation filter that applies the checkpoint's statistics without updating them.
         cfg = (config.get_evaluation_config_object() or config).copy(copy_frozen=False)
@@ -142,16 +142,16 @@ class CheckpointPolicy:
             if aggregation is not None or member is not None:
                 raise UserInputError(
                     f"{self.path} is a {self.algo_cls.__name__} checkpoint with one policy: "
-                    "--aggregation and --member apply to DEPO / IPPO ensembles."
+                    "an aggregation or a member applies to DEPO / IPPO ensembles."
                 )
             return "policy"
         if member is not None:
-            if not 0 <= member < self.num_members:
-                raise UserInputError(f"--member {member} is out of range: this ensemble has members 0..{self.num_members - 1}.")
+            if not 0 <= member < self.num_policies:
+                raise UserInputError(f"member={member} is out of range: this ensemble has members 0..{self.num_policies - 1}.")
             self.module.set_policy_mode(member)
             return f"member_{member}"
         if aggregation is not None and aggregation not in AGGREGATIONS:
-            raise UserInputError(f"--aggregation {aggregation!r} is unknown: use one of {', '.join(AGGREGATIONS)}.")
+            raise UserInputError(f"aggregation={aggregation!r} is unknown: use one of {', '.join(AGGREGATIONS)}.")
         mode = aggregation or self.module.aggregation
         self.module.set_policy_mode(mode)
         return mode
@@ -165,7 +165,7 @@ class CheckpointPolicy:
         (the median is the lower middle one for even K); returns the members' results."""
         from rllib_depo.depo import elite_and_median
 
-        runs = [self.run(num_episodes, member=k, explore=explore) for k in range(self.num_members)]
+        runs = [self.run(num_episodes, member=k, explore=explore) for k in range(self.num_policies)]
         self.module.set_selected_members(*elite_and_median([r.mean for r in runs]))
         return runs
 
@@ -173,7 +173,7 @@ class CheckpointPolicy:
 
     def run(self, num_episodes: int, aggregation: Optional[str] = None, member: Optional[int] = None, explore: bool = False) -> EvaluationResult:
         if not isinstance(num_episodes, int) or num_episodes < 1:
-            raise UserInputError(f"--episodes {num_episodes!r} must be an integer >= 1.")
+            raise UserInputError(f"num_episodes={num_episodes!r} must be an integer >= 1.")
         name = self.set_policy(aggregation, member)
         episodes = self.runner.sample(num_episodes=num_episodes, explore=explore)
         done = [e for e in episodes if e.is_done][:num_episodes]
@@ -213,7 +213,7 @@ def _grab_frame(sink_id, *, env, env_index, **kwargs):
             frame = env.envs[env_index].render()
         except Exception as e:  # no OpenGL backend (MuJoCo) or no rgb_array mode
             raise UserInputError(
-                f"--video: rendering the env failed ({type(e).__name__}: {e}). MuJoCo renders "
+                f"recording a video: rendering the env failed ({type(e).__name__}: {e}). MuJoCo renders "
                 "offscreen with MUJOCO_GL=egl (needs libEGL, e.g. an NVIDIA driver or Mesa) or "
                 "MUJOCO_GL=osmesa (software; Debian/Ubuntu package libosmesa6)."
             ) from None
@@ -224,15 +224,15 @@ def _grab_frame(sink_id, *, env, env_index, **kwargs):
 def check_video_path(out_path: str) -> None:
     ext = os.path.splitext(out_path)[1].lower()
     if ext not in (".gif", ".mp4"):
-        raise UserInputError(f"--video {out_path!r}: the file name must end in .gif or .mp4.")
+        raise UserInputError(f"video path {out_path!r}: the file name must end in .gif or .mp4.")
     parent = os.path.dirname(os.path.abspath(out_path))
     if not os.path.isdir(parent):
-        raise UserInputError(f"--video {out_path!r}: folder {parent} does not exist.")
+        raise UserInputError(f"video path {out_path!r}: folder {parent} does not exist.")
     if ext == ".mp4":
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
-            raise UserInputError("--video *.mp4 needs `pip install imageio imageio-ffmpeg`; or write a .gif (Pillow, installed).") from None
+            raise UserInputError("an .mp4 video needs `pip install imageio imageio-ffmpeg`; or write a .gif (Pillow, installed).") from None
 
 
 def write_video(frames: List[np.ndarray], out_path: str, fps: int = 30, env_fps: int = 30, max_side: int = 320) -> None:

@@ -113,12 +113,24 @@ def run_experiment(
 
     storage_path = resolve_storage_path(storage_path)
     exp_dir = experiment_dir(exp, storage_path)
-    if resume and tune.Tuner.can_restore(exp_dir):
-        print(f"Resuming {exp.name} from {exp_dir}", flush=True)
-        tuner = tune.Tuner.restore(exp_dir, trainable=exp.run, resume_unfinished=True, resume_errored=True)
-        return tuner.fit()
     param_space = dict(exp.config)
     param_space["env"] = exp.env
+    if resume and tune.Tuner.can_restore(exp_dir):
+        print(f"Resuming {exp.name} from {exp_dir}", flush=True)
+        for line in check_resume_state(exp_dir):
+            print(f"rllib-depo train: note: {line}", flush=True)
+        try:
+            # The param space is not in Tune's tuner.pkl: without it, a restart (an
+            # unreadable experiment state) would run trials with the defaults.
+            tuner = tune.Tuner.restore(
+                exp_dir, trainable=exp.run, resume_unfinished=True, resume_errored=True, param_space=param_space
+            )
+        except ValueError as e:
+            raise UserInputError(
+                f"--resume {exp.name}: {e}. Resume with the same file and --config/--seed/--num-samples "
+                "the run was started with."
+            ) from None
+        return tuner.fit()
     tuner = tune.Tuner(
         exp.run,
         param_space=param_space,
@@ -136,6 +148,92 @@ def run_experiment(
     )
     print(f"Running {exp.name} ({exp.run} on {exp.env}); results in {exp_dir}", flush=True)
     return tuner.fit()
+
+
+# ---- resuming -----------------------------------------------------------------------
+# Tune writes its experiment state (experiment_state-*.json) every few seconds, in
+# place: a run killed while it writes leaves it empty, and one killed between a
+# checkpoint and the next state write leaves a state that does not know the newest
+# checkpoint. Tune then silently restarts the experiment, or the trial, from iteration 1.
+
+
+def _checkpoint_index(name: str) -> int:
+    return int(name.rsplit("_", 1)[1]) if name.startswith("checkpoint_") and name.rsplit("_", 1)[1].isdigit() else -1
+
+
+def complete_checkpoints(trial_dir: str) -> List[str]:
+    """The trial's checkpoint folders that RLlib finished writing, oldest first."""
+    out = []
+    for name in sorted(os.listdir(trial_dir)) if os.path.isdir(trial_dir) else []:
+        path = os.path.join(trial_dir, name)
+        if _checkpoint_index(name) >= 0 and all(
+            os.path.exists(os.path.join(path, f)) for f in ("rllib_checkpoint.json", "algorithm_state.pkl")
+        ):
+            out.append(name)
+    return out
+
+
+def _read_experiment_state(path: str):
+    from ray.tune.utils.serialization import _loads_with_cloudpickle
+
+    try:
+        with open(path) as f:
+            return _loads_with_cloudpickle(f.read())
+    except Exception:  # empty or cut short
+        return None
+
+
+def check_resume_state(exp_dir: str) -> List[str]:
+    """What ``--resume`` will do, in plain words, where Tune would otherwise be silent.
+
+    An unreadable newest experiment state is moved aside (``.unreadable``) when an
+    older readable one exists, so Tune restores from that instead of restarting.
+    For every trial whose newest complete checkpoint on disk is newer than the one
+    Tune's state knows, says which checkpoint the trial continues from (or that it
+    restarts from iteration 1) and why.
+    """
+    from ray.tune.experiment.trial import Trial
+
+    notes = []
+    states = sorted(f for f in os.listdir(exp_dir) if f.startswith("experiment_state-") and f.endswith(".json"))
+    state = None
+    while states:
+        newest = os.path.join(exp_dir, states.pop())
+        state = _read_experiment_state(newest)
+        if state is not None:
+            break
+        if states:
+            os.replace(newest, newest + ".unreadable")
+            notes.append(
+                f"Tune's newest experiment state {os.path.basename(newest)} is unreadable (the run was "
+                f"killed while Tune wrote it); moved it aside and resuming from {states[-1]}."
+            )
+    trial_dirs = sorted(d for d in os.listdir(exp_dir) if os.path.isdir(os.path.join(exp_dir, d)))
+    on_disk = {d: complete_checkpoints(os.path.join(exp_dir, d)) for d in trial_dirs}
+    if state is None:
+        saved = [f"{d}/{c[-1]}" for d, c in on_disk.items() if c]
+        notes.append(
+            "Tune's experiment state is unreadable (the run was killed while Tune wrote it), so Tune "
+            "restarts every trial of this experiment from iteration 1 in new trial folders"
+            + (f"; the checkpoints on disk ({', '.join(saved)}) are kept but not continued from." if saved else ".")
+        )
+        return notes
+    for trial_json, _ in state.get("trial_data", []):
+        try:
+            trial = Trial.from_json_state(trial_json, stub=True)
+        except Exception:
+            continue
+        name = trial.storage.trial_dir_name
+        known = trial.storage.current_checkpoint_index
+        newest = max((_checkpoint_index(c) for c in on_disk.get(name, [])), default=-1)
+        if newest > known:
+            start = f"continues from checkpoint_{known:06d}" if known >= 0 else "restarts from iteration 1"
+            notes.append(
+                f"trial {trial.trial_id} {start}: Tune saved its state before checkpoint_{newest:06d} was "
+                "registered (the run was killed right after writing it), and Tune restores only "
+                "checkpoints its state knows."
+            )
+    return notes
 
 
 def summarize(grid) -> List[str]:

@@ -4,20 +4,27 @@ Per minibatch (docs/design.md §1, steps 6-7), for all K members at once:
 
 - task loss: Two-side Clip surrogate (Eq. 18) of the shared batch with
   ``rho = pi_k / pi_i`` (i the row's behaviour member, Eq. 10), plus
-  ``kl_coeff_k * KL(pi_i || pi_k)``;
+  ``kl_coeff_k * KL(pi_i || pi_k)`` (``kl_reference="own"``: KL(pi_k_old || pi_k));
 - diversity loss: the same surrogate with member k's diversity advantages;
 - critic k: squared error to the task value targets on the rows k collected;
 - DVN k: squared error to its diversity value targets on all rows.
 
 Two backward passes give the diversity gradient g_d and the task gradient g_t
 of all members; with several learners both are averaged across learners; then
-Eq. 20 fuses them per member over the actor's parameters, and each member's
-gradient is clipped to global norm ``grad_clip`` on its own.
+Eq. 20 fuses them per member over the actor's parameters (`compute_gradients`),
+each member's gradient is clipped on its own (`postprocess_gradients_for_module`,
+``grad_clip_scope``) and the optimizer steps every member whose gradients are
+finite (`apply_gradients`).
+
+Hand-offs between these hooks: `_Minibatch` (one minibatch's diversity loss and
+the members that must skip it) and `_Iteration` (statistics summed over the
+iteration's minibatches, read once in `after_gradient_based_update`).
 """
 
 import contextlib
 import logging
-from typing import Any, Dict
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional
 
 import numpy as np
 import torch
@@ -37,6 +44,7 @@ from rllib_depo.names import (
     DIV_REWARDS,
     DIV_VALUE_TARGETS,
     DIVERSITY_LOSS,
+    DIVERSITY_METRICS,
     DIVERSITY_REWARD_MEAN,
     DVN_LOSS,
     DVN_VALUES,
@@ -44,6 +52,7 @@ from rllib_depo.names import (
     KL_COEFF,
     LEARNER_METRICS,
     LOG_STD,
+    MEAN_RATIO,
     MEANS,
     MEANS_OUT_OF_BOUNDS,
     MEMBER_INDEX_COLUMN,
@@ -54,6 +63,8 @@ from rllib_depo.names import (
     OLD_MEANS,
     OUT_OF_BOUNDS_COLUMN,
     SKIPPED_UPDATES,
+    TASK_LOSS,
+    VF_LOSS,
     member_key,
 )
 
@@ -88,14 +99,36 @@ def check_precision(precision: str, device: torch.device):
     return torch.bfloat16
 
 
-def own_rows_index(member: torch.Tensor, num_members: int):
+@dataclass
+class _Minibatch:
+    """From `compute_loss_for_module` to `compute_gradients` to `apply_gradients`."""
+
+    div_loss: Optional[TensorType] = None  # summed over members; None without diversity
+    skip: Optional[TensorType] = None  # (K,) bool: members whose gradients were not finite
+
+
+@dataclass
+class _Iteration:
+    """Per-member statistics summed over an iteration's minibatches (metric name -> (K,))."""
+
+    sums: Dict[str, TensorType] = field(default_factory=dict)
+    minibatches: int = 0
+    skipped: Optional[TensorType] = None  # (K,) minibatch steps each member skipped
+
+    def add(self, stats: Dict[str, TensorType]) -> None:
+        for name, value in stats.items():
+            value = value.detach()
+            self.sums[name] = self.sums[name] + value if name in self.sums else value.clone()
+
+
+def own_rows_index(member: torch.Tensor, num_policies: int):
     """``(B,)`` behaviour-member ids to a padded ``(K, M)`` row index and validity mask.
 
     Row ``idx[k, j]`` is the j-th row collected by member k; ``valid[k, j]`` is
     false on padding. Lets critic k run only on its own rows, batched over K.
     """
     order = torch.argsort(member, stable=True)
-    counts = torch.bincount(member, minlength=num_members)
+    counts = torch.bincount(member, minlength=num_policies)
     width = max(int(counts.max().item()), 1)
     starts = torch.cumsum(counts, 0) - counts
     pos = torch.arange(width, device=member.device)
@@ -111,15 +144,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
     def build(self) -> None:
         super().build()
         self._autocast_dtype = check_precision(self.config.learner_precision, self._device)
-        self._depo_div_loss: Dict[ModuleID, TensorType] = {}
-        self._depo_metric_sums: Dict[ModuleID, TensorType] = {}
-        self._depo_num_minibatches: Dict[ModuleID, int] = {}
-        self._depo_similarity: Dict[ModuleID, TensorType] = {}
-        self._depo_bad_members: Dict[ModuleID, TensorType] = {}
-        self._depo_skipped_updates: Dict[ModuleID, TensorType] = {}
-
-    def _set_kl_coeffs(self, module_id, coeffs) -> None:
-        self.depo_kl_coeffs[module_id].data.copy_(torch.as_tensor(coeffs, device=self._device))
+        self._depo_minibatch: Dict[ModuleID, _Minibatch] = {}
+        self._depo_iteration: Dict[ModuleID, _Iteration] = {}
 
     @override(TorchLearner)
     def configure_optimizers_for_module(self, module_id: ModuleID, config=None) -> None:
@@ -180,7 +206,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         self, *, module_id: ModuleID, config, batch: Dict[str, Any], fwd_out: Dict[str, TensorType]
     ) -> TensorType:
         module = self.module[module_id].unwrapped()
-        k = module.num_members
+        K = module.num_policies
         # Network outputs in fp32 from here on (bf16 under learner_precision="bf16").
         means = fwd_out[MEANS].float()  # (K, B, A)
         log_std = fwd_out[LOG_STD].float()[:, None, :]  # (K, 1, A)
@@ -192,9 +218,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         # (K, B) weight of row b in member k's actor and DVN losses: the whole
         # shared batch (Eq. 10), or k's own rows ("w/o Sharing"), times k's
         # bootstrap subset ("w/ Mask").
-        weights = mask[None].expand(k, -1)
+        weights = mask[None].expand(K, -1)
         if not config.use_data_sharing:
-            weights = weights * (behaviour[None] == torch.arange(k, device=mask.device)[:, None]).float()
+            weights = weights * (behaviour[None] == torch.arange(K, device=mask.device)[:, None]).float()
         if BOOTSTRAP_MASK in batch:
             weights = weights * batch[BOOTSTRAP_MASK].float().transpose(0, 1)
         num_valid = weights.sum(dim=-1).clamp_min(1.0)
@@ -229,7 +255,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         task_loss = -task_surrogate
         total = task_loss - entropy_coeff * entropy
         if config.use_kl_loss:
-            total = total + self.depo_kl_coeffs[module_id] * kl
+            total = total + self.curr_kl_coeffs_per_module[module_id] * kl
 
         # Critic k on the rows member k collected (or on all rows).
         obs = batch[Columns.OBS].float()
@@ -238,7 +264,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             vf_err = (values - batch[Postprocessing.VALUE_TARGETS][None]).pow(2)
             vf_loss = masked_mean(torch.clamp(vf_err, 0, config.vf_clip_param))
         else:
-            idx, valid = own_rows_index(behaviour, k)
+            idx, valid = own_rows_index(behaviour, K)
             values = module.critic_values(obs[idx]).float()  # (K, M)
             vf_err = (values - batch[Postprocessing.VALUE_TARGETS][idx]).pow(2)
             own_mask = valid.float() * mask[idx]
@@ -247,7 +273,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             ).clamp_min(1.0)
         total = total + config.vf_loss_coeff * vf_loss
 
-        zeros = torch.zeros(k, device=means.device)
+        zeros = torch.zeros(K, device=means.device)
         div_loss = dvn_loss = div_reward_mean = zeros
         if config.use_diversity:
             div_adv = batch[DIV_ADVANTAGES].float().transpose(0, 1)  # (K, B)
@@ -257,24 +283,24 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 dvn_err = (fwd_out[DVN_VALUES].float() - batch[DIV_VALUE_TARGETS].float().transpose(0, 1)).pow(2)
                 dvn_loss = masked_mean(dvn_err)
                 total = total + dvn_loss
-        self._depo_div_loss[module_id] = div_loss.sum() if config.use_diversity else None
+        self._depo_minibatch[module_id] = _Minibatch(div_loss=div_loss.sum() if config.use_diversity else None)
 
-        spread = masked_mean(batch[MEMBER_SPREAD_COLUMN].float().transpose(0, 1))
-        out_of_bounds = masked_mean(batch[OUT_OF_BOUNDS_COLUMN].float().transpose(0, 1))
-        stats = torch.stack(
-            [task_loss, div_loss, vf_loss, dvn_loss, kl, masked_mean(ratio), div_reward_mean, spread, out_of_bounds]
-        )
-        self._accumulate(module_id, stats.detach())
+        stats = {
+            TASK_LOSS: task_loss,
+            DIVERSITY_LOSS: div_loss,
+            VF_LOSS: vf_loss,
+            DVN_LOSS: dvn_loss,
+            KL: kl,
+            MEAN_RATIO: masked_mean(ratio),
+            DIVERSITY_REWARD_MEAN: div_reward_mean,
+            MEMBER_SPREAD: masked_mean(batch[MEMBER_SPREAD_COLUMN].float().transpose(0, 1)),
+            MEANS_OUT_OF_BOUNDS: masked_mean(batch[OUT_OF_BOUNDS_COLUMN].float().transpose(0, 1)),
+        }
+        iteration = self._depo_iteration.setdefault(module_id, _Iteration())
+        iteration.add(stats)
+        iteration.minibatches += 1
         # Members are independent: the gradient of the sum is each member's own.
         return total.sum()
-
-    def _accumulate(self, module_id, stats):
-        if module_id in self._depo_metric_sums:
-            self._depo_metric_sums[module_id] += stats
-            self._depo_num_minibatches[module_id] += 1
-        else:
-            self._depo_metric_sums[module_id] = stats.clone()
-            self._depo_num_minibatches[module_id] = 1
 
     def _average_across_learners(self, flat: torch.Tensor) -> torch.Tensor:
         if self._is_distributed():
@@ -290,10 +316,11 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         for module_id, task_loss in loss_per_module.items():
             module = self.module[module_id].unwrapped()
             config = self.config.get_config_for_module(module_id)
-            k = module.num_members
+            K = module.num_policies
             actor, critic, dvn = self._param_groups(module, config)
             others = critic + dvn
-            div_loss = self._depo_div_loss.pop(module_id, None)
+            handoff = self._depo_minibatch.setdefault(module_id, _Minibatch())
+            div_loss = handoff.div_loss
             # Two backward passes for all K members: g_d, then g_t (+ critic, DVN).
             div_grads = (
                 torch.autograd.grad(div_loss, actor, retain_graph=True) if div_loss is not None else None
@@ -301,9 +328,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             task_grads = torch.autograd.grad(task_loss, actor + others)
 
             # Flatten per member: (K, P_actor), (K, P_actor), (K, P_others).
-            flat_t = torch.cat([g.reshape(k, -1) for g in task_grads[: len(actor)]], dim=1)
-            flat_o = torch.cat([g.reshape(k, -1) for g in task_grads[len(actor):]], dim=1)
-            flat_d = torch.cat([g.reshape(k, -1) for g in div_grads], dim=1) if div_grads is not None else None
+            flat_t = torch.cat([g.reshape(K, -1) for g in task_grads[: len(actor)]], dim=1)
+            flat_o = torch.cat([g.reshape(K, -1) for g in task_grads[len(actor):]], dim=1)
+            flat_d = torch.cat([g.reshape(K, -1) for g in div_grads], dim=1) if div_grads is not None else None
             if self._is_distributed():
                 # Fusion is non-linear: average g_t and g_d across learners first.
                 pieces = [p for p in (flat_t, flat_o, flat_d) if p is not None]
@@ -316,12 +343,11 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             norm_o = flat_o.norm(dim=1)
             norms = [flat_t.norm(dim=1), norm_o] + ([flat_d.norm(dim=1)] if flat_d is not None else [])
             bad = self._check_finite(module_id, torch.stack(norms), flat_t, flat_o, flat_d)
+            handoff.skip = bad
             if bad is not None:
                 # Those members skip this step: zero gradients keep the fusion finite.
-                self._depo_bad_members[module_id] = bad
                 flat_t, flat_o = (torch.where(bad[:, None], 0.0, x) for x in (flat_t, flat_o))
                 flat_d = torch.where(bad[:, None], 0.0, flat_d) if flat_d is not None else None
-                norm_o = flat_o.norm(dim=1)
             if flat_d is not None:
                 if config.fusion == "bisector":
                     fused = objectives.fuse_gradients(flat_t, flat_d)  # Eq. 20, per member
@@ -336,33 +362,17 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 similarity = objectives.cosine_similarity(flat_t, flat_d)
             else:
                 fused = flat_t
-                similarity = torch.zeros(k, device=flat_t.device)
-            self._depo_similarity[module_id] = self._depo_similarity.get(module_id, 0.0) + similarity.detach()
+                similarity = None
+            if similarity is not None:
+                self._depo_iteration.setdefault(module_id, _Iteration()).add({OBJECTIVE_SIMILARITY: similarity})
 
-            # Per-network pieces of each member's gradient: (K, P_actor) fused actor,
-            # then critic and DVN (columns of flat_o in that order).
-            sizes = [sum(p[0].numel() for p in net) for net in (critic, dvn)]
-            pieces = [(fused, actor)] + [
-                (piece, net) for piece, net in zip(torch.split(flat_o, sizes, dim=1), (critic, dvn)) if net
-            ]
-            scales = [None] * len(pieces)
-            if config.grad_clip is not None:
-                if config.grad_clip_scope == "member":
-                    # The paper's: member k's whole gradient (fused actor, critic, DVN)
-                    # to global norm grad_clip.
-                    norm = torch.sqrt(fused.pow(2).sum(dim=1) + norm_o.pow(2))
-                    scales = [self._clip_factor(norm, config.grad_clip)] * len(pieces)
-                else:
-                    # "network": member k's actor, critic and DVN each on its own.
-                    scales = [self._clip_factor(piece.norm(dim=1), config.grad_clip) for piece, _ in pieces]
-            for (flat, group), scale in zip(pieces, scales):
+            # Unclipped per-parameter gradients (clipped in postprocess_gradients_for_module).
+            for flat, group in ((fused, actor), (flat_o, others)):
                 offset = 0
                 for p in group:
                     n = p[0].numel()
-                    g = flat[:, offset: offset + n]
                     # A new contiguous tensor: a strided view is read as flat memory by fused Adam.
-                    g = g * scale if scale is not None else g.clone()
-                    grads[self.get_param_ref(p)] = g.reshape(p.shape).contiguous()
+                    grads[self.get_param_ref(p)] = flat[:, offset: offset + n].reshape(p.shape).contiguous()
                     offset += n
         return grads
 
@@ -412,7 +422,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         for ref, grad in gradients_dict.items():
             self._params[ref].grad = grad
         for module_id, optimizer_names in self._module_optimizers.items():
-            bad = self._depo_bad_members.pop(module_id, None)
+            handoff = self._depo_minibatch.pop(module_id, None)
+            bad = handoff.skip if handoff is not None else None
             for optimizer_name in optimizer_names:
                 optimizer = self.get_optimizer(module_id, optimizer_name)
                 self._ensure_lr_schedulers(module_id, optimizer_name, optimizer)
@@ -433,8 +444,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                     for t, old in kept:
                         t[bad] = old
             if bad is not None:
-                counts = self._depo_skipped_updates.setdefault(module_id, torch.zeros_like(bad, dtype=torch.long))
-                counts += bad.long()
+                iteration = self._depo_iteration.setdefault(module_id, _Iteration())
+                iteration.skipped = bad.long() + (iteration.skipped if iteration.skipped is not None else 0)
 
     def _ensure_lr_schedulers(self, module_id, optimizer_name, optimizer) -> None:
         """RLlib's `TorchLearner.apply_gradients` creates the user's LR schedulers on the
@@ -450,67 +461,95 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
 
     @override(TorchLearner)
     def postprocess_gradients_for_module(self, *, module_id, config=None, module_gradients_dict):
-        # Per-member clipping already happened in `compute_gradients`.
-        return module_gradients_dict
+        """Clips each member's gradient on its own, where RLlib clips (its own clip would
+        take one norm over all K members).
+
+        ``grad_clip_scope="member"`` (the paper's): member k's fused actor, critic and
+        DVN gradient together to global norm ``grad_clip``; ``"network"``: its actor,
+        critic and DVN each to ``grad_clip``.
+        """
+        config = config or self.config.get_config_for_module(module_id)
+        if config.grad_clip is None:
+            return module_gradients_dict
+        module = self.module[module_id].unwrapped()
+        nets = [
+            [self.get_param_ref(p) for p in net if self.get_param_ref(p) in module_gradients_dict]
+            for net in self._param_groups(module, config)
+        ]
+        nets = [refs for refs in nets if refs]
+        K = module.num_policies
+
+        def sq_norms(refs):  # (K,) squared norms of each member's slice
+            return sum(module_gradients_dict[r].reshape(K, -1).pow(2).sum(dim=1) for r in refs)
+
+        if config.grad_clip_scope == "member":
+            nets = [[r for refs in nets for r in refs]]
+        out = dict(module_gradients_dict)
+        for refs in nets:
+            factor = self._clip_factor(sq_norms(refs).sqrt(), config.grad_clip)  # (K, 1)
+            for r in refs:
+                g = module_gradients_dict[r]
+                out[r] = g * factor.reshape((K,) + (1,) * (g.dim() - 1))
+        return out
 
     @override(DEPOLearner)
     def before_gradient_based_update(self, *, timesteps: Dict[str, Any]) -> None:
         super().before_gradient_based_update(timesteps=timesteps)
-        self._depo_metric_sums.clear()
-        self._depo_num_minibatches.clear()
-        self._depo_similarity.clear()
+        self._depo_iteration.clear()
+
+    @override(PPOTorchLearner)
+    def _update_module_kl_coeff(self, *, module_id: ModuleID, config, kl_loss) -> None:
+        """PPO's adaptive KL rule, per member: coefficient k x1.5 where member k's mean
+        KL exceeds 2 ``kl_target``, x0.5 where it is below ``kl_target`` / 2."""
+        coeffs = self.curr_kl_coeffs_per_module[module_id]
+        kl = torch.as_tensor(kl_loss, dtype=coeffs.dtype, device=coeffs.device)
+        factor = torch.where(
+            kl > 2.0 * config.kl_target,
+            torch.full_like(coeffs, 1.5),
+            torch.where(kl < 0.5 * config.kl_target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)),
+        )
+        coeffs.data *= factor
 
     @override(DEPOLearner)
     def after_gradient_based_update(self, *, timesteps: Dict[str, Any]) -> None:
         super().after_gradient_based_update(timesteps=timesteps)
-        for module_id in list(self._depo_metric_sums):
+        for module_id, iteration in list(self._depo_iteration.items()):
+            if not iteration.minibatches:
+                continue
             module = self.module[module_id].unwrapped()
             config = self.config.get_config_for_module(module_id)
-            n = self._depo_num_minibatches[module_id]
-            sums = torch.cat([self._depo_metric_sums[module_id], self._depo_similarity[module_id][None]])
-            means = self._average_across_learners(sums / n)  # (num metrics, K)
-            kl = means[LEARNER_METRICS.index(KL)]
-            # PPO's adaptive KL rule, per member.
-            coeffs = self.depo_kl_coeffs[module_id]
-            coeffs.data *= 1.0 if not config.use_kl_loss else torch.where(
-                kl > 2.0 * config.kl_target,
-                torch.full_like(coeffs, 1.5),
-                torch.where(kl < 0.5 * config.kl_target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)),
-            )
+            names = sorted(iteration.sums)
+            # Means over minibatches (and learners): metric name -> (K,) numpy.
+            stacked = torch.stack([iteration.sums[n] for n in names]) / iteration.minibatches
+            values = dict(zip(names, self._average_across_learners(stacked).cpu().numpy()))
+            if config.use_kl_loss:
+                self._update_module_kl_coeff(module_id=module_id, config=config, kl_loss=values[KL])
             # Delayed-update targets, Eq. 21, once per iteration.
             if config.use_diversity and config.use_delayed_update:
-                objectives.polyak_update(
-                    module.target_actor.parameters(), module.actor.parameters(), config.tau
-                )
-            values = means.cpu().numpy()
-            # What this run does not compute (zeros in `values`) is not logged: a 0
-            # would read as a measurement in results and plots.
-            unmeasured = (
-                {DIVERSITY_LOSS, DVN_LOSS, DIVERSITY_REWARD_MEAN, OBJECTIVE_SIMILARITY}
-                if not config.use_diversity
-                else set() if config.use_dvn else {DVN_LOSS}
-            )
+                objectives.polyak_update(module.target_actor.parameters(), module.actor.parameters(), config.tau)
+            # What this run does not compute is not logged: a 0 would read as a
+            # measurement in results and plots.
+            unmeasured = set(DIVERSITY_METRICS) if not config.use_diversity else set() if config.use_dvn else {DVN_LOSS}
             logged = {}
-            for m, name in enumerate(LEARNER_METRICS):
-                if name in unmeasured:
+            for name in LEARNER_METRICS:
+                if name in unmeasured or name not in values:
                     continue
-                for k in range(module.num_members):
-                    logged[member_key(k, name)] = float(values[m, k])
-            for k, c in enumerate(coeffs.detach().cpu().numpy()):
+                for k, v in enumerate(values[name]):
+                    logged[member_key(k, name)] = float(v)
+            for k, c in enumerate(self.curr_kl_coeffs_per_module[module_id].detach().cpu().numpy()):
                 logged[member_key(k, KL_COEFF)] = float(c)
+            means_over_members = [MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS]
             if config.use_diversity:
-                for name in (DIVERSITY_REWARD_MEAN, OBJECTIVE_SIMILARITY):  # Figs. 5, 7
-                    logged[name] = float(values[LEARNER_METRICS.index(name)].mean())
-            for name in (MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS):
-                logged[name] = float(values[LEARNER_METRICS.index(name)].mean())
+                means_over_members += [DIVERSITY_REWARD_MEAN, OBJECTIVE_SIMILARITY]  # Figs. 5, 7
+            for name in means_over_members:
+                logged[name] = float(np.mean(values[name]))
             # Minibatch steps each member skipped this iteration (non-finite gradients).
-            skipped = self._depo_skipped_updates.pop(module_id, None)
-            skipped = skipped.tolist() if skipped is not None else [0] * module.num_members
+            skipped = iteration.skipped.tolist() if iteration.skipped is not None else [0] * module.num_policies
             for k, n in enumerate(skipped):
                 logged[member_key(k, SKIPPED_UPDATES)] = int(n)
             logged[SKIPPED_UPDATES] = int(sum(skipped))
             if config.use_diversity and config.fusion != "bisector":
-                beta = self.adapt_fusion_beta(module_id, values[LEARNER_METRICS.index(DIVERSITY_REWARD_MEAN)])
+                beta = self.adapt_fusion_beta(module_id, values[DIVERSITY_REWARD_MEAN])
                 for k, b in enumerate(beta):
                     logged[member_key(k, BETA)] = float(b)
                 logged[BETA] = float(np.mean(beta))

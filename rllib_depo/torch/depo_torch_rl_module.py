@@ -74,14 +74,14 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
     def setup(self):
         check_spaces(self.observation_space, self.action_space)
         cfg = self.model_config or {}
-        self.num_members = int(cfg.get("num_policies", 5))
-        if self.num_members < 1:
-            raise ValueError(f"num_policies={self.num_members} must be >= 1.")
+        self.num_policies = int(cfg.get("num_policies", 5))
+        if self.num_policies < 1:
+            raise ValueError(f"num_policies={self.num_policies} must be >= 1.")
         hiddens = list(cfg.get("fcnet_hiddens", [256, 256]))
         activation = cfg.get("fcnet_activation", "relu")
         obs_dim = int(np.prod(self.observation_space.shape))
         act_dim = int(np.prod(self.action_space.shape))
-        k = self.num_members
+        k = self.num_policies
 
         # Actor: Gaussian mean net + state-independent log-std per member.
         self.actor = EnsembleMLP(k, obs_dim, hiddens, act_dim, activation)
@@ -127,15 +127,15 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
             raise ValueError(
                 f"policy mode {mode!r} is not None, one of {(ENSEMBLE_EVAL,) + AGGREGATIONS} or a member index."
             )
-        if is_member and not 0 <= int(mode) < self.num_members:
-            raise ValueError(f"policy mode {mode!r}: member index must lie in [0, {self.num_members}).")
+        if is_member and not 0 <= int(mode) < self.num_policies:
+            raise ValueError(f"policy mode {mode!r}: member index must lie in [0, {self.num_policies}).")
         self.policy_mode = int(mode) if is_member else mode
 
     def set_selected_members(self, elite: int, median: int) -> None:
         """Members the "elite" and "median" aggregations use (Table 3)."""
         for name, k in (("elite", elite), ("median", median)):
-            if not 0 <= int(k) < self.num_members:
-                raise ValueError(f"{name} member {k} is not in [0, {self.num_members}).")
+            if not 0 <= int(k) < self.num_policies:
+                raise ValueError(f"{name} member {k} is not in [0, {self.num_policies}).")
         self.elite_member.fill_(int(elite))
         self.median_member.fill_(int(median))
 
@@ -164,13 +164,13 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         key = (b, str(device))
         cache = self.__dict__.setdefault("_routing_cache", {})
         if key not in cache:
-            cache[key] = torch.arange(b, device=device) % self.num_members
+            cache[key] = torch.arange(b, device=device) % self.num_policies
         return cache[key]
 
     def _act(self, obs: torch.Tensor, mode, explore: bool = False) -> Dict[str, torch.Tensor]:
         obs = obs.float()
         b = obs.shape[0]
-        k = self.num_members
+        k = self.num_policies
         if mode is None:
             member = self._routing(b, obs.device)
             if b % k == 0:

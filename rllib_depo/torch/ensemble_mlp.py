@@ -38,10 +38,10 @@ class EnsembleLinear(nn.Module):
     independently, so members start with different random weights.
     """
 
-    def __init__(self, num_members: int, in_features: int, out_features: int):
+    def __init__(self, num_policies: int, in_features: int, out_features: int):
         super().__init__()
-        self.weight = nn.Parameter(torch.empty(num_members, in_features, out_features))
-        self.bias = nn.Parameter(torch.empty(num_members, 1, out_features))
+        self.weight = nn.Parameter(torch.empty(num_policies, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(num_policies, 1, out_features))
         bound = 1.0 / math.sqrt(in_features) if in_features > 0 else 0.0
         # nn.Linear's default: kaiming_uniform(a=sqrt(5)) == U(-1/sqrt(in), 1/sqrt(in)).
         nn.init.uniform_(self.weight, -bound, bound)
@@ -59,7 +59,7 @@ class EnsembleMLP(nn.Module):
 
     def __init__(
         self,
-        num_members: int,
+        num_policies: int,
         in_features: int,
         hiddens: Sequence[int],
         out_features: int,
@@ -69,11 +69,11 @@ class EnsembleMLP(nn.Module):
         sizes = [in_features, *hiddens, out_features]
         layers = []
         for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-            layers.append(EnsembleLinear(num_members, n_in, n_out))
+            layers.append(EnsembleLinear(num_policies, n_in, n_out))
             if i < len(sizes) - 2:
                 layers.append(activation_module(activation))
         self.net = nn.Sequential(*layers)
-        self.num_members = num_members
+        self.num_policies = num_policies
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
