@@ -24,10 +24,16 @@ setup(
         "matplotlib",  # `rllib-depo plot`; brings Pillow for `rllib-depo evaluate --video x.gif`
     ],
     extras_require={
-        "test": ["pytest>=7", "pytest-timeout"],
+        "test": ["pytest>=7", "pytest-timeout", "onnx", "onnxruntime", "ruff"],
         "video": ["imageio", "imageio-ffmpeg"],  # `--video x.mp4`
+        "export": ["onnx", "onnxruntime"],  # `rllib-depo export CKPT -o policy.onnx`
     },
-    entry_points={"console_scripts": ["rllib-depo=rllib_depo.tools.cli:main"]},
+    entry_points={
+        "console_scripts": [
+            "rllib-depo=rllib_depo.tools.cli:main",
+            "rllib=rllib_depo.tools.cli:rllib_main",  # RLlib removed its own `rllib` command
+        ]
+    },
     classifiers=[
         "Programming Language :: Python :: 3",
         "Topic :: Scientific/Engineering :: Artificial Intelligence",

@@ -249,7 +249,9 @@ class DEPOConfig(PPOConfig):
         and the old stack's ``model`` is refused with the fix (`rllib_depo.config_keys`)."""
         from rllib_depo.config_keys import to_attribute_names, unknown_key_message
 
-        config_dict = dict(config_dict)
+        # An AlgorithmConfig passed as a dict (RLlib's `default_resource_request` does):
+        # its `to_dict()` holds the settings as written.
+        config_dict = config_dict.to_dict() if isinstance(config_dict, AlgorithmConfig) else dict(config_dict)
         if "model" in config_dict and config_dict["model"] == self.model:
             del config_dict["model"]  # the unused old-stack default, as `to_dict` writes it
         follows_k = config_dict.pop(_FOLLOWS_K, False)

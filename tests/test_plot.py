@@ -206,3 +206,28 @@ def test_only_evaluation_iterations_count_as_evaluated():
     assert not evaluated({"training_iteration": 41, "config": {"evaluation_interval": 10}, "evaluation": ev})
     assert not evaluated({"training_iteration": 40, "config": {"evaluation_interval": None}, "evaluation": ev})
     assert not evaluated({"training_iteration": 40, "config": {"evaluation_interval": 10}})
+
+
+def test_ensemble_is_drawn_against_evaluated_members_when_they_were_evaluated(tmp_path):
+    """Like with like: with member evaluations in the results, panel 1 compares the
+    ensemble's evaluation return with the members' evaluation returns (not their
+    stochastic training returns)."""
+    from rllib_depo.tools.plotting import EVAL_MEMBER_BEST, EVAL_MEMBER_MEAN, _return_series
+
+    exp = tmp_path / "evaluated"
+    rows = []
+    for i, (ens, ev, train) in enumerate([(10, (4, 8), (100, 200)), (30, (20, 40), (300, 100))], start=1):
+        r = _row(i * 100, ens=ens, members=train)
+        for k, v in enumerate(ev):
+            r["evaluation"][f"member_{k}"] = {"episode_return_mean": v}
+        rows.append(r)
+    _write_trial(exp, "DEPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2}, rows)
+    (run,) = load_runs([str(exp)])
+    np.testing.assert_allclose(run.curve(EVAL_MEMBER_BEST).mean, [8, 40])
+    np.testing.assert_allclose(run.curve(EVAL_MEMBER_MEAN).mean, [6, 30])
+    assert _return_series(run) == [EVAL_ENSEMBLE, EVAL_MEMBER_BEST, EVAL_MEMBER_MEAN]
+    # Without member evaluations the training returns stand in.
+    exp2 = tmp_path / "trained"
+    _write_trial(exp2, "DEPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2}, [_row(100, ens=1, members=(2, 3))])
+    (run2,) = load_runs([str(exp2)])
+    assert _return_series(run2) == [EVAL_ENSEMBLE, TRAIN_MEMBER_BEST, TRAIN_MEMBER_MEAN]

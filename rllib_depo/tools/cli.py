@@ -18,6 +18,8 @@ from typing import List, Optional
 from rllib_depo.tools.errors import UserInputError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+# The command's name in messages: `rllib-depo`, or `rllib` (see `rllib_main`).
+PROG = "rllib-depo"
 
 
 def _add_train(sub):
@@ -87,6 +89,24 @@ def _add_plot(sub):
     p.set_defaults(func=cmd_plot)
 
 
+def _add_export(sub):
+    p = sub.add_parser(
+        "export",
+        help="write a checkpoint's deployed policy as an ONNX or TorchScript file",
+        description=(
+            "Write a deterministic observation -> action model of a DEPO / IPPO / PPO checkpoint "
+            "(observation filter, policy, action unsquashing) that runs without Ray: ONNX "
+            "(-o policy.onnx; needs `pip install \"rllib-depo[export]\"`) or TorchScript (-o policy.pt)."
+        ),
+    )
+    p.add_argument("checkpoint", help="checkpoint folder (algo.save_to_path() or Tune's checkpoint_NNNNNN)")
+    p.add_argument("-o", "--output", required=True, help="file to write: .onnx, or .pt / .ts for TorchScript")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--aggregation", help="DEPO/IPPO: average (Eq. 6, default), median, elite or voting")
+    g.add_argument("--member", type=int, help="DEPO/IPPO: member K alone")
+    p.set_defaults(func=cmd_export)
+
+
 def _add_keys(sub):
     p = sub.add_parser("keys", help="list the config keys a tuned example may use for a trainable")
     p.add_argument("run", help="trainable name, e.g. DEPO, IPPO, PPO")
@@ -95,13 +115,14 @@ def _add_keys(sub):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="rllib-depo",
+        prog=PROG,
         description="Train, evaluate and plot DEPO (and PPO / IPPO baselines) with Ray RLlib.",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,evaluate,plot,keys}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,evaluate,plot,export,keys}")
     _add_train(sub)
     _add_evaluate(sub)
     _add_plot(sub)
+    _add_export(sub)
     _add_keys(sub)
     return parser
 
@@ -135,7 +156,7 @@ def cmd_train(args) -> int:
         raise UserInputError(f"--checkpoint-freq {args.checkpoint_freq} must be >= 0.")
     if args.resume and (args.stop or args.config or args.seed is not None or args.num_samples != 1):
         print(
-            "rllib-depo train: warning: --resume continues each run with the settings it was started "
+            f"{PROG} train: warning: --resume continues each run with the settings it was started "
             "with; --stop, --config, --seed and --num-samples apply to experiments that start now.",
             file=sys.stderr,
         )
@@ -160,13 +181,30 @@ def cmd_train(args) -> int:
             check_not_started(exp, args.storage_path)
     if os.environ.get("RAY_ADDRESS") and "://" not in (args.storage_path or ""):
         print(
-            "rllib-depo train: warning: on a multi-node cluster Tune needs a storage path every node "
+            f"{PROG} train: warning: on a multi-node cluster Tune needs a storage path every node "
             "can reach (a shared folder or a URI such as s3://bucket/results); give it with --storage-path.",
             file=sys.stderr,
         )
+    from rllib_depo.tools.runner import local_resources, resource_message, trial_resources
+
+    needs = {exp.name: trial_resources(exp) for exp in experiments}
+    if not os.environ.get("RAY_ADDRESS"):
+        # A local Ray instance: what it will offer is known before it starts.
+        have = local_resources(args.num_cpus)
+        for exp in experiments:
+            problem = needs[exp.name] and resource_message(exp, needs[exp.name], have, "this machine's Ray instance")
+            if problem and not args.resume:
+                raise UserInputError(problem)
     import ray
 
     _init_ray(args.num_cpus)
+    if os.environ.get("RAY_ADDRESS"):
+        # A cluster may add nodes (autoscaler): warn, do not refuse.
+        have = {k: float(v) for k, v in ray.cluster_resources().items() if k in ("CPU", "GPU")}
+        for exp in experiments:
+            problem = needs[exp.name] and resource_message(exp, needs[exp.name], have, "the cluster (now)")
+            if problem:
+                print(f"{PROG} train: warning: {problem} Ignore this if an autoscaler adds nodes.", file=sys.stderr)
     status = EXIT_OK
     try:
         for exp in experiments:
@@ -185,7 +223,7 @@ def cmd_train(args) -> int:
             if stopped:
                 # Tune handles Ctrl-C itself and returns: do not start the next experiment.
                 print(
-                    f"rllib-depo train: {exp.name} was interrupted ({len(stopped)} trial(s) unfinished); "
+                    f"{PROG} train: {exp.name} was interrupted ({len(stopped)} trial(s) unfinished); "
                     f"run the same command with --resume to continue it from {experiment_dir(exp, args.storage_path)}.",
                     file=sys.stderr,
                 )
@@ -256,6 +294,14 @@ def cmd_plot(args) -> int:
     return EXIT_OK
 
 
+def cmd_export(args) -> int:
+    from rllib_depo.tools.export import export
+
+    name = export(args.checkpoint, args.output, aggregation=args.aggregation, member=args.member)
+    print(f"{name} of {args.checkpoint} written to {args.output} (input 'obs', output 'action')")
+    return EXIT_OK
+
+
 def cmd_keys(args) -> int:
     from ray.rllib.algorithms.algorithm import Algorithm
 
@@ -292,16 +338,24 @@ def in_flag_terms(message: str) -> str:
     return message
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def main(argv: Optional[List[str]] = None, prog: str = "rllib-depo") -> int:
+    global PROG
+    PROG = prog
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except UserInputError as e:
-        print(f"rllib-depo {args.command}: error: {in_flag_terms(str(e))}", file=sys.stderr)
+        print(f"{PROG} {args.command}: error: {in_flag_terms(str(e))}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"rllib-depo {args.command}: interrupted; `rllib-depo train ... --resume` continues a training run.", file=sys.stderr)
+        print(f"{PROG} {args.command}: interrupted; `{PROG} train ... --resume` continues a training run.", file=sys.stderr)
         return EXIT_INTERRUPTED
+
+
+def rllib_main() -> int:
+    """The ``rllib`` console script: RLlib's removed ``rllib train file x.yaml`` command
+    (Ray 2.61 ships no ``rllib`` script), the same commands and options as ``rllib-depo``."""
+    return main(prog="rllib")
 
 
 if __name__ == "__main__":

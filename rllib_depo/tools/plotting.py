@@ -57,6 +57,8 @@ EVAL_RETURN = "eval_return"  # evaluation["env_runners"]: a plain PPO run's eval
 TRAIN_RETURN = "train_return"  # env_runners.episode_return_mean (all members' episodes)
 TRAIN_MEMBER_MEAN = "train_member_mean"  # mean over k of member_k's training return
 TRAIN_MEMBER_BEST = "train_member_best"  # max over k of member_k's training return
+EVAL_MEMBER_MEAN = "eval_member_mean"  # mean over k of evaluation["member_k"] (where evaluated)
+EVAL_MEMBER_BEST = "eval_member_best"  # max over k of evaluation["member_k"]
 DIVERSITY = "diversity"  # learners.default_policy.diversity_reward_mean (Fig. 5, 7)
 SIMILARITY = "objective_similarity"  # learners.default_policy.objective_similarity
 
@@ -234,6 +236,11 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
         # Mean and best (max) over the members that report on an iteration.
         series[TRAIN_MEMBER_MEAN] = _row_reduce(per_member, np.mean)
         series[TRAIN_MEMBER_BEST] = _row_reduce(per_member, np.max)
+        evaluated_members = np.array([series[member_key(k, "eval_return")] for k in members], dtype=float).T
+        if np.isfinite(evaluated_members).any():
+            # The members' own evaluation returns: the same quantity as the ensemble's.
+            series[EVAL_MEMBER_MEAN] = _row_reduce(evaluated_members, np.mean)
+            series[EVAL_MEMBER_BEST] = _row_reduce(evaluated_members, np.max)
     series = {k: np.asarray(v, dtype=float) for k, v in series.items()}
     return Trial(trial_dir, params.get("seed"), steps, series, params), algo
 
@@ -361,6 +368,8 @@ def _finite(v) -> bool:
 _RETURN_STYLES = [
     (EVAL_ENSEMBLE, "-", 2.0, "ensemble eval (Eq. 6 average, 'DEPO avg.')"),
     (EVAL_RETURN, "-", 2.0, "evaluation return (PPO)"),
+    (EVAL_MEMBER_BEST, "--", 1.3, "best member, evaluation"),
+    (EVAL_MEMBER_MEAN, ":", 1.5, "mean of members, evaluation"),
     (TRAIN_MEMBER_BEST, "--", 1.3, "best member, training"),
     (TRAIN_MEMBER_MEAN, ":", 1.5, "mean of members, training"),
     (TRAIN_RETURN, "-.", 1.3, "training return (PPO)"),
@@ -368,7 +377,10 @@ _RETURN_STYLES = [
 
 
 def _return_series(run: Run) -> List[str]:
-    names = [n for n in (EVAL_ENSEMBLE, TRAIN_MEMBER_BEST, TRAIN_MEMBER_MEAN) if run.has(n)]
+    """Panel 1's curves of a run: the ensemble against its members evaluated the same way
+    where the members were evaluated, else against their (stochastic) training returns."""
+    members = (EVAL_MEMBER_BEST, EVAL_MEMBER_MEAN) if run.has(EVAL_MEMBER_BEST) else (TRAIN_MEMBER_BEST, TRAIN_MEMBER_MEAN)
+    names = [n for n in (EVAL_ENSEMBLE,) + members if run.has(n)]
     if not names:  # a plain PPO run (or one without per-member returns)
         names = [n for n in (EVAL_RETURN, TRAIN_RETURN) if run.has(n)]
     return names

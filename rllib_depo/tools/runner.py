@@ -150,6 +150,59 @@ def run_experiment(
     return tuner.fit()
 
 
+# ---- resources ----------------------------------------------------------------------
+
+
+def trial_resources(exp: Experiment) -> Optional[Dict[str, float]]:
+    """The CPUs and GPUs one trial of ``exp`` asks Ray for (RLlib's own request: the
+    driver/local learner, env runners, evaluation env runners, remote learners), or None
+    for trainables that are not RLlib algorithms."""
+    from ray.rllib.algorithms.algorithm import Algorithm
+
+    from rllib_depo.tools.tuned_examples import first_variant
+
+    cls = exp.trainable
+    if not (isinstance(cls, type) and issubclass(cls, Algorithm)):
+        return None
+    config = dict(first_variant(exp.config))
+    config["env"] = exp.env
+    need = cls.default_resource_request(config).required_resources
+    return {"CPU": float(need.get("CPU", 0)), "GPU": float(need.get("GPU", 0))}
+
+
+def resource_message(exp: Experiment, need: Dict[str, float], have: Dict[str, float], where: str) -> Optional[str]:
+    """Why one trial of ``exp`` cannot start on ``have`` (None when it can), and how to run it smaller."""
+    short = [k for k in ("CPU", "GPU") if need.get(k, 0) > have.get(k, 0) + 1e-9]
+    if not short:
+        return None
+    c = exp.config
+    parts = [
+        f"{c.get('num_env_runners', c.get('num_workers', 2))} env runner(s)",
+        f"{c.get('evaluation_num_env_runners', 0)} evaluation env runner(s)",
+        f"{c.get('num_learners', 0)} remote learner(s) (0: the learner runs in the trial's own process)",
+    ]
+    asked = ", ".join(f"{need[k]:g} {k}" for k in short)
+    has = ", ".join(f"{have.get(k, 0):g} {k}" for k in short)
+    return (
+        f"{exp.name} needs {asked} per trial ({'; '.join(parts)}) but {where} has {has}: the trial would "
+        "wait PENDING. Run it smaller, e.g. --config '{\"num_env_runners\": 1, \"evaluation_num_env_runners\": 0}' "
+        "(the train batch stays the same; sampling takes longer), or give Ray more logical CPUs with "
+        "--num-cpus (they are then shared by the processes)."
+    )
+
+
+def local_resources(num_cpus: Optional[int]) -> Dict[str, float]:
+    """What a local Ray instance started with ``--num-cpus`` (or all cores) offers."""
+    gpus = 0
+    try:
+        import torch
+
+        gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    except ImportError:
+        pass
+    return {"CPU": float(num_cpus or os.cpu_count() or 1), "GPU": float(gpus)}
+
+
 # ---- resuming -----------------------------------------------------------------------
 # Tune writes its experiment state (experiment_state-*.json) every few seconds, in
 # place: a run killed while it writes leaves it empty, and one killed between a

@@ -199,12 +199,12 @@ def check_stop_keys(stop: Dict[str, Any], where: str) -> None:
             raise UserInputError(f"{where}: stop value {key}: {value!r} must be a number.")
 
 
-def _first_variant(value):
+def first_variant(value):
     """A concrete config with every ``grid_search`` replaced by its first value, for checks."""
     if isinstance(value, dict):
         if set(value) == {"grid_search"} and isinstance(value["grid_search"], list) and value["grid_search"]:
-            return _first_variant(value["grid_search"][0])
-        return {k: _first_variant(v) for k, v in value.items()}
+            return first_variant(value["grid_search"][0])
+        return {k: first_variant(v) for k, v in value.items()}
     return value
 
 
@@ -267,7 +267,7 @@ def prepare(
         check_env_exists(env)
         check = trainable.get_default_config()
         try:
-            check.update_from_dict(to_attribute_names(_first_variant(config)))
+            check.update_from_dict(to_attribute_names(first_variant(config)))
             check.environment(env)
             check.validate()
             preflight_env(trainable, check)
