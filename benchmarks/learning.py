@@ -55,6 +55,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_STORAGE = os.path.join(ROOT, "benchmarks", "results", "study")
 DOCS = os.path.join(ROOT, "docs")
 
+
+def _code_version() -> str:
+    """The commit the runs are made with (the tree's HEAD, '+' if it has changes)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        return head + ("+" if dirty else "") if head else "unknown"
+    except OSError:
+        return "unknown"
+
+
+CODE_VERSION = _code_version()
+
 # ---- what is run ----------------------------------------------------------------
 
 # Shared by every variant: the PPO paper's MuJoCo settings (see the module docstring).
@@ -95,6 +108,12 @@ REMEDIES = {
 ALL = {k: v for r in REMEDIES.values() for k, v in r.items()}
 # PPO (and IPPO) observe through the same filter as the DEPO variants they face.
 PPO_BASE = {"observation_filter": "MeanStdFilter"}
+# Second round (after the first showed PPO far ahead and the combination of all
+# remedies pulling members apart): the paper with observation normalisation, where
+# each critic learns from the whole shared batch (5x the rows), with and without the
+# diversity regularisation and bounded diversity.
+OBS = {**PAPER, **REMEDIES["obsnorm"]}
+SHARED_CRITIC = {"critic_on_shared_batch": True}
 
 
 def _variants():
@@ -104,6 +123,10 @@ def _variants():
     v["depo-all"] = ("DEPO", {**PAPER, **ALL})
     for name, remedy in REMEDIES.items():
         v[f"depo-all-no-{name}"] = ("DEPO", {**PAPER, **{k: x for k, x in ALL.items() if k not in remedy}})
+    v["depo-obs-nodiv"] = ("DEPO", {**OBS, "use_diversity": False})
+    v["depo-obs-nodiv-sc"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC})
+    v["depo-obs-bounded-sc"] = ("DEPO", {**OBS, **REMEDIES["bounded"], **SHARED_CRITIC})
+    v["depo-obs-bounded"] = ("DEPO", {**OBS, **REMEDIES["bounded"]})
     v["ppo"] = ("PPO", dict(PPO_BASE))
     v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
@@ -122,9 +145,14 @@ PHASES = {
         # In the order they run: the baseline, each remedy, all of them, PPO, then
         # all-but-one (which remedy the combination needs).
         "variants": (
-            "depo-paper", "depo-all", "ppo",
-            "depo-obsnorm", "depo-klown", "depo-bounded", "depo-clipnet", "depo-tau05",
+            # round 1: the baseline, all remedies, PPO, observation normalisation alone
+            "depo-paper", "depo-all", "ppo", "depo-obsnorm",
+            # round 2: what keeps DEPO behind PPO (see OBS above)
+            "depo-obs-nodiv", "depo-obs-nodiv-sc", "depo-obs-bounded-sc", "depo-obs-bounded",
+            # each remedy alone, PPO's own settings
+            "depo-klown", "depo-bounded", "depo-clipnet", "depo-tau05",
             "ppo-nokl", "ppo-noclip",
+            # all but one
             "depo-all-no-obsnorm", "depo-all-no-klown", "depo-all-no-bounded",
             "depo-all-no-clipnet", "depo-all-no-tau05",
         ),
@@ -309,6 +337,7 @@ def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> N
         scored = final_scores(t, episodes)
         r = row(phase, env, variant, seed, int(last.get("num_env_steps_sampled_lifetime", 0)), scored["scores"])
         r["checkpoint"] = scored["checkpoint"]
+        r["code"] = CODE_VERSION
         r["train_time_s"] = round(float(last.get("time_total_s", 0.0)), 1)
         r["eval_time_s"] = round(time.time() - start, 1)
         rows.append(r)
