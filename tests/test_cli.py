@@ -408,3 +408,79 @@ def test_every_option_is_documented_in_help():
                 assert action.help and len(action.help) > 10, (name, action.dest)
     code, out, _ = run_cli("evaluate", "--help", timeout=120)
     assert code == 0 and "--aggregation" in out and "MUJOCO_GL" in out
+
+
+# ---- resources, the `rllib` name, keys, exit codes ------------------------------
+
+
+def test_train_says_what_a_file_needs_against_what_ray_gets_before_starting(capsys):
+    path = os.path.join(TUNED, "hopper-depo.yaml")  # 10 env runners, an evaluation runner, the driver
+    assert main(["train", "file", path, "--num-cpus", "2"]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "needs 12 CPU per trial" in err and "10 env runner(s)" in err and "has 2 CPU" in err, err
+    assert '--config \'{"num_env_runners": 1' in err
+
+
+def test_rllib_is_a_second_name_for_the_command(capsys):
+    from rllib_depo.tools.cli import main as cli_main
+
+    assert cli_main(["keys", "DEPO"], prog="rllib") == 0
+    out = capsys.readouterr().out
+    assert "num_policies: 5" in out and "kl_reference: 'behaviour'" in out
+    assert cli_main(["evaluate", "/nonexistent/checkpoint"], prog="rllib") == EXIT_USAGE
+    assert capsys.readouterr().err.startswith("rllib evaluate: error: ")
+    import shutil
+
+    script = shutil.which("rllib")
+    if script:  # installed with the package (pip install .)
+        p = subprocess.run([script, "keys", "IPPO"], capture_output=True, text=True, timeout=300, env=child_env())
+        assert p.returncode == 0 and "num_policies: 5" in p.stdout, p.stderr[-2000:]
+
+
+def test_keys_lists_every_setting_once_with_its_default():
+    code, out, err = run_cli("keys", "PPO", timeout=300)
+    assert code == 0, err[-2000:]
+    keys = [line.split(":", 1)[0] for line in out.splitlines() if ":" in line]
+    assert len(keys) == len(set(keys)) and "lambda" in keys and "lambda_" not in keys
+    assert "num_policies" not in keys  # PPO's own keys only
+
+
+FAILING = """\
+exp:
+  env: tests.failing_env:FailingPendulum-v0
+  run: DEPO
+  stop: {training_iteration: 3}
+  config: {num_policies: 2, num_env_runners: 0, train_batch_size: 200, minibatch_size: 100, num_epochs: 1}
+"""
+
+
+def test_a_failing_trial_exits_with_status_1(tmp_path):
+    code, out, err = run_cli("train", "file", _write(tmp_path, FAILING), "--storage-path", str(tmp_path / "r"), "--num-cpus", "1", timeout=300)
+    assert code == 1, (out[-2000:], err[-2000:])
+    assert "ERROR" in out and "the env failed on purpose" in out + err
+
+
+def test_ctrl_c_stops_the_run_and_exits_with_status_130(tmp_path):
+    import signal
+    import time
+
+    from conftest import spawn
+
+    args = ["train", "file", SMALL, "--storage-path", str(tmp_path), "--num-cpus", "1", "--stop", '{"training_iteration": 200}',
+            "--config", '{"evaluation_interval": null}']
+    proc = spawn([sys.executable, "-m", "rllib_depo", *args])
+    lines = []
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if re.search(r"iter\s+2\b", line):
+                break
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, "".join(lines)[-3000:] + out[-3000:]
+    assert "--resume" in out

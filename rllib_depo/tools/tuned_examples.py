@@ -17,6 +17,7 @@ the default instead. Here an unknown config or stop key is an error naming the
 key, the file and the nearest valid key, raised before Ray starts.
 """
 
+import importlib
 import json
 import os
 import re
@@ -289,7 +290,15 @@ def check_env_exists(env) -> None:
 
         if not _global_registry.contains(ENV_CREATOR, env):
             try:
-                gym.spec(env)
+                module, _, name = env.rpartition(":")
+                if module:  # gymnasium's "module:EnvId": the module registers the env
+                    importlib.import_module(module)
+                gym.spec(name)
+            except ImportError as e:
+                raise UserInputError(
+                    f"env {env!r}: cannot import module {module!r} ({e}); gymnasium's \"module:EnvId\" "
+                    "ids need that module on the Python path."
+                ) from None
             except gym.error.Error as e:
                 ids = list(gym.envs.registry)
                 raise UserInputError(
