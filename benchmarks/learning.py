@@ -127,6 +127,8 @@ def _variants():
     v["depo-obs-nodiv-sc"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC})
     v["depo-obs-bounded-sc"] = ("DEPO", {**OBS, **REMEDIES["bounded"], **SHARED_CRITIC})
     v["depo-obs-bounded"] = ("DEPO", {**OBS, **REMEDIES["bounded"]})
+    # K PPO learners on the shared batch: PPO's clip (Eq. 5) instead of TSC (Eq. 18).
+    v["depo-obs-nodiv-sc-ppoclip"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC, "use_two_side_clip": False})
     v["ppo"] = ("PPO", dict(PPO_BASE))
     v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
@@ -148,7 +150,8 @@ PHASES = {
             # round 1: the baseline, all remedies, PPO, observation normalisation alone
             "depo-paper", "depo-all", "ppo", "depo-obsnorm",
             # round 2: what keeps DEPO behind PPO (see OBS above)
-            "depo-obs-nodiv", "depo-obs-nodiv-sc", "depo-obs-bounded-sc", "depo-obs-bounded",
+            "depo-obs-nodiv", "depo-obs-nodiv-sc", "depo-obs-bounded-sc", "depo-obs-nodiv-sc-ppoclip",
+            "depo-obs-bounded",
             # each remedy alone, PPO's own settings
             "depo-klown", "depo-bounded", "depo-clipnet", "depo-tau05",
             "ppo-nokl", "ppo-noclip",
