@@ -160,6 +160,7 @@ def test_plot_writes_a_png_from_the_cli_run(small_run, tmp_path):
     assert png.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_resume_continues_a_killed_training_run_from_its_checkpoint(tmp_path):
     args = ["train", "file", SMALL, "--storage-path", str(tmp_path), "--checkpoint-freq", "1", "--num-cpus", "1",
             "--stop", '{"training_iteration": 4}', "--config", '{"min_time_s_per_iteration": 2, "evaluation_interval": null}']
@@ -224,6 +225,7 @@ def test_resume_says_which_checkpoint_a_trial_continues_from_when_tunes_state_is
     assert "restarts from iteration 1" in note
 
 
+@pytest.mark.slow
 def test_resume_with_an_unreadable_tune_state_says_so_and_does_not_hang(small_run, tmp_path):
     import shutil
 
@@ -454,12 +456,14 @@ exp:
 """
 
 
+@pytest.mark.slow
 def test_a_failing_trial_exits_with_status_1(tmp_path):
     code, out, err = run_cli("train", "file", _write(tmp_path, FAILING), "--storage-path", str(tmp_path / "r"), "--num-cpus", "1", timeout=300)
     assert code == 1, (out[-2000:], err[-2000:])
     assert "ERROR" in out and "the env failed on purpose" in out + err
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_run_and_exits_with_status_130(tmp_path):
     import signal
     import time

@@ -45,6 +45,7 @@ def test_env_copies_follow_k_set_after_the_fact_or_by_dict():
     assert DEPOConfig.from_state(fixed.get_state()).num_envs_per_env_runner == 6
 
 
+@pytest.mark.slow
 def test_tuner_grid_search_over_the_ensemble_size(ray_session, tmp_path):
     """Table 2's study as a Tune sweep: every trial gets K env copies."""
     config = tiny().training(num_policies=tune.grid_search([2, 3]))
@@ -71,6 +72,7 @@ def test_dict_config_takes_model_config_and_refuses_typos_and_the_old_model_key(
         IPPOConfig().update_from_dict({"model": {"fcnet_hiddens": [8]}})
 
 
+@pytest.mark.slow
 def test_tune_run_with_a_plain_dict_config(ray_session, tmp_path):
     analysis = tune.run(
         DEPO,

@@ -190,6 +190,7 @@ def _mab(cols):
     return MultiAgentBatch({DEFAULT_MODULE_ID: SampleBatch(cols)}, env_steps=n)
 
 
+@pytest.mark.slow
 def test_two_learners_average_gradients_before_fusion_and_stay_identical(ray_session):
     config = hopper_config(0, num_epochs=1, shuffle_batch_per_epoch=False)
     local, d1, d2 = _fixed_batch(config)

@@ -6,11 +6,14 @@ untrained ensemble and the trained one with its action means sign-flipped both
 score far below it.
 """
 
+import pytest
 import torch
 
 from rllib_depo import DEPOConfig
 from rllib_depo.callbacks import unwrap_module
 from rllib_depo.names import ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
+
+pytestmark = pytest.mark.slow
 
 THRESHOLD = 500.0
 MAX_ITERATIONS = 30  # x 2000 env steps

@@ -37,6 +37,7 @@ from rllib_depo.names import (
     member_key,
 )
 
+
 K = 3
 
 
@@ -82,6 +83,7 @@ def assert_member_shares(result, n, k=K):
 # ---- 1. Fault tolerance: a killed env runner ------------------------------------
 
 
+@pytest.mark.slow
 def test_killed_env_runner_is_restarted_with_learner_weights_and_member_routing(ray_session):
     # RLlib 2.61's defaults (restart_failed_env_runners=True, max 1000 restarts)
     # apply to DEPO unchanged: no DEPO-specific setting is needed.
@@ -354,6 +356,7 @@ finally:
 
 
 @pytest.mark.timeout(600)
+@pytest.mark.slow
 def test_depo_trains_on_a_two_node_cluster_via_ray_address():
     # Unix socket paths are limited to ~107 characters: keep the temp dir short.
     ray_tmp = tempfile.mkdtemp(prefix="rdc", dir="/tmp")
@@ -424,6 +427,7 @@ print("RESTORED" + json.dumps({
 
 
 @pytest.mark.timeout(600)
+@pytest.mark.slow
 def test_tune_restores_an_interrupted_trial_from_its_checkpoint(tmp_path):
     # Both the interrupted run and the restore run in their own processes with
     # their own local Ray, as a user resuming after a crash would: the restore
@@ -452,6 +456,7 @@ def test_tune_restores_an_interrupted_trial_from_its_checkpoint(tmp_path):
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.slow
 def test_two_learners_stay_identical_and_env_runner_follows_over_iterations(ray_session):
     config = (
         small_depo_config(k=K, batch=600, minibatch_size=150, num_epochs=2)

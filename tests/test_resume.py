@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from ray.rllib.core import DEFAULT_MODULE_ID
 
+pytestmark = pytest.mark.slow
+
 pytest.importorskip("mujoco")
 
 WORKER = textwrap.dedent(
