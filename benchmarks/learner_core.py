@@ -47,7 +47,9 @@ def make_step(k, hidden, obs_dim, act_dim, batch, device, precision, depo):
     log_std = torch.zeros(k, act_dim, device=device, requires_grad=True)
     actor_params = list(actor.parameters()) + [log_std]
     other_params = list(critic.parameters()) + (list(dvn.parameters()) if depo else [])
-    opt = torch.optim.Adam(actor_params + other_params, lr=1e-4, fused=device.type in ("cuda", "cpu"))
+    opt = torch.optim.Adam(
+        actor_params + other_params, lr=1e-4, fused=device.type in ("cuda", "cpu")
+    )
     obs = torch.randn(batch, obs_dim, device=device)
     actions = torch.randn(batch, act_dim, device=device)
     old_logp = torch.randn(batch, device=device) - 3.0
@@ -68,13 +70,16 @@ def make_step(k, hidden, obs_dim, act_dim, batch, device, precision, depo):
             task = -objectives.two_side_clip(ratio, adv[None], 0.2).mean(-1)
             div = -objectives.two_side_clip(ratio, div_adv, 0.2).mean(-1)
             # Critic k on its own rows (one in K), DVN k on all rows.
-            vf = ((values - targets[None]).pow(2) * (own[None] == torch.arange(k, device=device)[:, None])).mean(-1)
+            vf = (
+                (values - targets[None]).pow(2)
+                * (own[None] == torch.arange(k, device=device)[:, None])
+            ).mean(-1)
             total = (task + vf + (dvn_values - targets[None]).pow(2).mean(-1)).sum()
             g_d = torch.autograd.grad(div.sum(), actor_params, retain_graph=True)
             g_all = torch.autograd.grad(total, actor_params + other_params)
             flat_t = torch.cat([g.reshape(k, -1) for g in g_all[: len(actor_params)]], 1)
             flat_d = torch.cat([g.reshape(k, -1) for g in g_d], 1)
-            flat_o = torch.cat([g.reshape(k, -1) for g in g_all[len(actor_params):]], 1)
+            flat_o = torch.cat([g.reshape(k, -1) for g in g_all[len(actor_params) :]], 1)
             fused = objectives.fuse_gradients(flat_t, flat_d)  # Eq. 20 per member
             norms = torch.sqrt(fused.pow(2).sum(1) + flat_o.pow(2).sum(1))
             scale = torch.clamp(10.0 / (norms + 1e-6), max=1.0)[:, None]
@@ -82,7 +87,7 @@ def make_step(k, hidden, obs_dim, act_dim, batch, device, precision, depo):
                 offset = 0
                 for p in params:
                     n = p[0].numel()
-                    p.grad = flat[:, offset: offset + n].reshape(p.shape).contiguous()
+                    p.grad = flat[:, offset : offset + n].reshape(p.shape).contiguous()
                     offset += n
         else:
             surrogate = objectives.ppo_clip(ratio, adv[None], 0.2).mean()
@@ -105,8 +110,15 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=7)
     args = p.parse_args(argv)
     device = torch.device(args.device)
-    variants = {"PPO fp32": ("fp32", False), "DEPO fp32": ("fp32", True), "DEPO bf16": ("bf16", True)}
-    steps = {n: make_step(args.k, args.hidden, 11, 3, args.batch, device, prec, depo) for n, (prec, depo) in variants.items()}
+    variants = {
+        "PPO fp32": ("fp32", False),
+        "DEPO fp32": ("fp32", True),
+        "DEPO bf16": ("bf16", True),
+    }
+    steps = {
+        n: make_step(args.k, args.hidden, 11, 3, args.batch, device, prec, depo)
+        for n, (prec, depo) in variants.items()
+    }
     times = {n: [] for n in variants}
     for _ in range(args.repeats + 1):  # the first round warms up
         for name, step in steps.items():
@@ -118,8 +130,14 @@ def main(argv=None):
             if device.type == "cuda":
                 torch.cuda.synchronize()
             times[name].append((time.perf_counter() - start) / args.steps)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({os.cpu_count()} logical cores)"
-    print(f"{name}, torch {torch.__version__}: K={args.k}, {args.hidden}x{args.hidden}, minibatch {args.batch}")
+    name = (
+        torch.cuda.get_device_name(device)
+        if device.type == "cuda"
+        else f"CPU ({os.cpu_count()} logical cores)"
+    )
+    print(
+        f"{name}, torch {torch.__version__}: K={args.k}, {args.hidden}x{args.hidden}, minibatch {args.batch}"
+    )
     ppo = statistics.median(times["PPO fp32"][1:])
     for n, t in times.items():
         m = statistics.median(t[1:])

@@ -59,8 +59,15 @@ DOCS = os.path.join(ROOT, "docs")
 def _code_version() -> str:
     """The commit the runs are made with (the tree's HEAD, '+' if it has changes)."""
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
         return head + ("+" if dirty else "") if head else "unknown"
     except OSError:
         return "unknown"
@@ -122,13 +129,19 @@ def _variants():
         v[f"depo-{name}"] = ("DEPO", {**PAPER, **remedy})
     v["depo-all"] = ("DEPO", {**PAPER, **ALL})
     for name, remedy in REMEDIES.items():
-        v[f"depo-all-no-{name}"] = ("DEPO", {**PAPER, **{k: x for k, x in ALL.items() if k not in remedy}})
+        v[f"depo-all-no-{name}"] = (
+            "DEPO",
+            {**PAPER, **{k: x for k, x in ALL.items() if k not in remedy}},
+        )
     v["depo-obs-nodiv"] = ("DEPO", {**OBS, "use_diversity": False})
     v["depo-obs-nodiv-sc"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC})
     v["depo-obs-bounded-sc"] = ("DEPO", {**OBS, **REMEDIES["bounded"], **SHARED_CRITIC})
     v["depo-obs-bounded"] = ("DEPO", {**OBS, **REMEDIES["bounded"]})
     # K PPO learners on the shared batch: PPO's clip (Eq. 5) instead of TSC (Eq. 18).
-    v["depo-obs-nodiv-sc-ppoclip"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC, "use_two_side_clip": False})
+    v["depo-obs-nodiv-sc-ppoclip"] = (
+        "DEPO",
+        {**OBS, "use_diversity": False, **SHARED_CRITIC, "use_two_side_clip": False},
+    )
     v["ppo"] = ("PPO", dict(PPO_BASE))
     v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
@@ -148,16 +161,29 @@ PHASES = {
         # all-but-one (which remedy the combination needs).
         "variants": (
             # round 1: the baseline, all remedies, PPO, observation normalisation alone
-            "depo-paper", "depo-all", "ppo", "depo-obsnorm",
+            "depo-paper",
+            "depo-all",
+            "ppo",
+            "depo-obsnorm",
             # round 2: what keeps DEPO behind PPO (see OBS above)
-            "depo-obs-nodiv", "depo-obs-nodiv-sc", "depo-obs-bounded-sc", "depo-obs-nodiv-sc-ppoclip",
+            "depo-obs-nodiv",
+            "depo-obs-nodiv-sc",
+            "depo-obs-bounded-sc",
+            "depo-obs-nodiv-sc-ppoclip",
             "depo-obs-bounded",
             # each remedy alone, PPO's own settings
-            "depo-klown", "depo-bounded", "depo-clipnet", "depo-tau05",
-            "ppo-nokl", "ppo-noclip",
+            "depo-klown",
+            "depo-bounded",
+            "depo-clipnet",
+            "depo-tau05",
+            "ppo-nokl",
+            "ppo-noclip",
             # all but one
-            "depo-all-no-obsnorm", "depo-all-no-klown", "depo-all-no-bounded",
-            "depo-all-no-clipnet", "depo-all-no-tau05",
+            "depo-all-no-obsnorm",
+            "depo-all-no-klown",
+            "depo-all-no-bounded",
+            "depo-all-no-clipnet",
+            "depo-all-no-tau05",
         ),
     },
     # A minute's check of the whole pipeline (claims, Tune, final scores, report).
@@ -193,7 +219,9 @@ def make_config(env: str, variant: str, eval_every):
     config = (
         cls()
         .environment(f"{env}-v5")
-        .env_runners(num_env_runners=0, num_envs_per_env_runner=NUM_POLICIES, observation_filter=obs_filter)
+        .env_runners(
+            num_env_runners=0, num_envs_per_env_runner=NUM_POLICIES, observation_filter=obs_filter
+        )
         .training(num_policies=NUM_POLICIES, **{**BASE, **settings})
         .rl_module(model_config=dict(MODEL))
         .evaluation(
@@ -338,13 +366,23 @@ def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> N
                 seed = json.load(f).get("seed")
         start = time.time()
         scored = final_scores(t, episodes)
-        r = row(phase, env, variant, seed, int(last.get("num_env_steps_sampled_lifetime", 0)), scored["scores"])
+        r = row(
+            phase,
+            env,
+            variant,
+            seed,
+            int(last.get("num_env_steps_sampled_lifetime", 0)),
+            scored["scores"],
+        )
         r["checkpoint"] = scored["checkpoint"]
         r["code"] = CODE_VERSION
         r["train_time_s"] = round(float(last.get("time_total_s", 0.0)), 1)
         r["eval_time_s"] = round(time.time() - start, 1)
         rows.append(r)
-        print(f"{experiment_name(env, variant)} seed {seed}: {json.dumps(scored['scores'])}", flush=True)
+        print(
+            f"{experiment_name(env, variant)} seed {seed}: {json.dumps(scored['scores'])}",
+            flush=True,
+        )
     with open(os.path.join(exp_dir, "final.json"), "w") as f:
         json.dump({"episodes": episodes, "rows": rows}, f, indent=1)
 
@@ -363,8 +401,12 @@ def worker(args) -> int:
     from rllib_depo.tools.runner import run_experiment, unfinished
 
     phase_dir = os.path.join(args.storage, args.phase)
-    ray.init(address="local", num_cpus=2 if PHASES[args.phase]["eval_every"] else 1,
-             include_dashboard=False, log_to_driver=False)
+    ray.init(
+        address="local",
+        num_cpus=2 if PHASES[args.phase]["eval_every"] else 1,
+        include_dashboard=False,
+        log_to_driver=False,
+    )
     try:
         for env, variant in jobs(args.phase):
             name = experiment_name(env, variant)
@@ -374,10 +416,18 @@ def worker(args) -> int:
             try:
                 start = time.time()
                 exp = build_experiment(args.phase, env, variant)
-                grid = run_experiment(exp, storage_path=phase_dir, checkpoint_freq=args.checkpoint_freq,
-                                      resume=True, num_to_keep=2)
+                grid = run_experiment(
+                    exp,
+                    storage_path=phase_dir,
+                    checkpoint_freq=args.checkpoint_freq,
+                    resume=True,
+                    num_to_keep=2,
+                )
                 if unfinished(grid, exp.stop) or grid.errors:
-                    print(f"{name}: trial(s) unfinished or failed; run the same command to continue.", flush=True)
+                    print(
+                        f"{name}: trial(s) unfinished or failed; run the same command to continue.",
+                        flush=True,
+                    )
                     return 1
                 finish(args.phase, env, variant, exp_dir, args.final_episodes)
                 print(f"{name}: done in {time.time() - start:.0f} s", flush=True)
@@ -395,9 +445,19 @@ def run_workers(args) -> int:
     procs = []
     for i in range(args.workers):
         log = open(os.path.join(phase_dir, f"worker_{i}.log"), "a")
-        cmd = [sys.executable, os.path.abspath(__file__), "--phase", args.phase, "--worker",
-               "--storage", args.storage, "--checkpoint-freq", str(args.checkpoint_freq),
-               "--final-episodes", str(args.final_episodes)]
+        cmd = [
+            sys.executable,
+            os.path.abspath(__file__),
+            "--phase",
+            args.phase,
+            "--worker",
+            "--storage",
+            args.storage,
+            "--checkpoint-freq",
+            str(args.checkpoint_freq),
+            "--final-episodes",
+            str(args.final_episodes),
+        ]
         procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT))
         time.sleep(5)  # let the first claim its experiment before the next starts
     return max(p.wait() for p in procs)
@@ -411,7 +471,10 @@ def status(args) -> str:
         if os.path.exists(os.path.join(exp_dir, "final.json")):
             state = "done"
         else:
-            steps = [_last_result(t).get("num_env_steps_sampled_lifetime", 0) for t in trial_dirs(exp_dir)]
+            steps = [
+                _last_result(t).get("num_env_steps_sampled_lifetime", 0)
+                for t in trial_dirs(exp_dir)
+            ]
             state = f"{len(steps)} trial(s) started, env steps {steps}" if steps else "not started"
         lines.append(f"{experiment_name(env, variant):32s} {state}")
     return "\n".join(lines)
@@ -452,10 +515,16 @@ def table(rows, phase: str) -> str:
     spec = PHASES[phase]
     for env in spec["envs"]:
         for variant in spec["variants"]:
-            sel = [r for r in rows if r["phase"] == phase and r["env"] == f"{env}-v5" and r["preset"] == variant]
+            sel = [
+                r
+                for r in rows
+                if r["phase"] == phase and r["env"] == f"{env}-v5" and r["preset"] == variant
+            ]
             if not sel:
                 continue
-            gap = _stats([r["ensemble"] - r["best_member"] for r in sel if r["ensemble"] is not None])
+            gap = _stats(
+                [r["ensemble"] - r["best_member"] for r in sel if r["ensemble"] is not None]
+            )
             out.append(
                 f"| {env}-v5 | {variant} | {len(sel)} | "
                 + " | ".join(_fmt(_stats([r[c] for r in sel])) for c in COLUMNS)
@@ -476,7 +545,12 @@ def report(args) -> str:
     ]
     for phase, spec in PHASES.items():
         if any(r["phase"] == phase for r in rows):
-            parts += ["", f"## {phase}: {spec['steps']} env steps, seeds {list(spec['seeds'])}", "", table(rows, phase)]
+            parts += [
+                "",
+                f"## {phase}: {spec['steps']} env steps, seeds {list(spec['seeds'])}",
+                "",
+                table(rows, phase),
+            ]
     text = "\n".join(parts) + "\n"
     with open(os.path.join(args.storage, "tables.md"), "w") as f:
         f.write(text)
@@ -488,24 +562,51 @@ def plot(args) -> None:
 
     for phase, spec in PHASES.items():
         for env in spec["envs"]:
-            dirs = [os.path.join(args.storage, phase, experiment_name(env, v)) for v in spec["variants"]]
+            dirs = [
+                os.path.join(args.storage, phase, experiment_name(env, v)) for v in spec["variants"]
+            ]
             dirs = [d for d in dirs if os.path.exists(os.path.join(d, "final.json"))]
             if dirs and phase == "confirmation":
-                plot_results(dirs, os.path.join(DOCS, f"learning_{env.lower()}.png"),
-                             title=f"{env}-v5, {spec['steps']} env steps, seeds {list(spec['seeds'])}")
+                plot_results(
+                    dirs,
+                    os.path.join(DOCS, f"learning_{env.lower()}.png"),
+                    title=f"{env}-v5, {spec['steps']} env steps, seeds {list(spec['seeds'])}",
+                )
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--phase", choices=sorted(PHASES), default="screening")
-    p.add_argument("--workers", type=int, default=2, help="experiments run at once, one process each (default 2)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="experiments run at once, one process each (default 2)",
+    )
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--status", action="store_true", help="print which experiments are done and stop")
-    p.add_argument("--report", action="store_true", help="write docs/learning.json and the tables; train nothing")
-    p.add_argument("--plot", action="store_true", help="with --report: also draw docs/learning_{env}.png")
-    p.add_argument("--checkpoint-freq", type=int, default=25, help="checkpoint every N iterations (default 25)")
-    p.add_argument("--final-episodes", type=int, default=10, help="episodes per policy in the final scores (default 10)")
-    p.add_argument("--storage", default=DEFAULT_STORAGE, help=f"results folder (default {DEFAULT_STORAGE})")
+    p.add_argument(
+        "--status", action="store_true", help="print which experiments are done and stop"
+    )
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="write docs/learning.json and the tables; train nothing",
+    )
+    p.add_argument(
+        "--plot", action="store_true", help="with --report: also draw docs/learning_{env}.png"
+    )
+    p.add_argument(
+        "--checkpoint-freq", type=int, default=25, help="checkpoint every N iterations (default 25)"
+    )
+    p.add_argument(
+        "--final-episodes",
+        type=int,
+        default=10,
+        help="episodes per policy in the final scores (default 10)",
+    )
+    p.add_argument(
+        "--storage", default=DEFAULT_STORAGE, help=f"results folder (default {DEFAULT_STORAGE})"
+    )
     args = p.parse_args(argv)
     if args.status:
         print(status(args))

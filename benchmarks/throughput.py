@@ -49,7 +49,9 @@ def make_configs(args):
         depo = (
             DEPOConfig()
             .environment(args.env)
-            .env_runners(num_env_runners=args.num_env_runners, num_envs_per_env_runner=args.num_envs)
+            .env_runners(
+                num_env_runners=args.num_env_runners, num_envs_per_env_runner=args.num_envs
+            )
             .training(
                 num_policies=args.num_policies,
                 train_batch_size=args.train_batch_size,
@@ -198,7 +200,12 @@ ROWS = [
     ("sample/s", lambda m: m["steps"] / m["sample_s"], "{:10.0f}", "env steps per second"),
     ("learn s", lambda m: m["learn_s"], "{:10.2f}", "learner seconds per iteration"),
     ("iter s", lambda m: m["total_s"], "{:10.2f}", "seconds per iteration"),
-    ("peak MB", lambda m: m["peak_mb"], "{:10.0f}", "learner peak RSS above its start, first update"),
+    (
+        "peak MB",
+        lambda m: m["peak_mb"],
+        "{:10.0f}",
+        "learner peak RSS above its start, first update",
+    ),
     ("state MB", lambda m: m["state_mb"], "{:10.1f}", "learner parameters + Adam state"),
 ]
 
@@ -239,14 +246,24 @@ def measure_memory(a):
     out = {}
     for name in make_configs(a):
         cmd = [sys.executable, os.path.abspath(__file__), "--memory-probe", name, "--env", a.env]
-        for opt in ("num_policies", "num_env_runners", "num_envs", "train_batch_size", "minibatch_size", "num_epochs", "num_cpus", "seed", "num_gpus_per_learner"):
+        for opt in (
+            "num_policies",
+            "num_env_runners",
+            "num_envs",
+            "train_batch_size",
+            "minibatch_size",
+            "num_epochs",
+            "num_cpus",
+            "seed",
+            "num_gpus_per_learner",
+        ):
             cmd += ["--" + opt.replace("_", "-"), str(getattr(a, opt))]
         cmd += ["--precisions", *a.precisions]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         line = [l for l in proc.stdout.splitlines() if l.startswith("MEMORY ")]
         if proc.returncode or not line:
             raise RuntimeError(f"memory probe for {name} failed:\n{proc.stderr[-3000:]}")
-        out[name] = json.loads(line[-1][len("MEMORY "):])
+        out[name] = json.loads(line[-1][len("MEMORY ") :])
     return out
 
 
@@ -269,20 +286,35 @@ def run_one(args, num_policies, num_env_runners):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="Hopper-v5")
-    p.add_argument("--iterations", type=int, default=3, help="training iterations per algorithm (default 3)")
+    p.add_argument(
+        "--iterations", type=int, default=3, help="training iterations per algorithm (default 3)"
+    )
     p.add_argument("--num-policies", type=int, default=5, help="DEPO ensemble size K (default 5)")
     p.add_argument("--num-env-runners", type=int, default=1)
-    p.add_argument("--num-envs", type=int, default=5, help="env copies per env runner (a multiple of K)")
+    p.add_argument(
+        "--num-envs", type=int, default=5, help="env copies per env runner (a multiple of K)"
+    )
     p.add_argument("--train-batch-size", type=int, default=10000)
     p.add_argument("--minibatch-size", type=int, default=1024)
     p.add_argument("--num-epochs", type=int, default=20)
     p.add_argument("--num-cpus", type=int, default=2, help="CPUs given to ray.init (default 2)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sweep", action="store_true", help="K = 1, 3, 5, 10 (1 env runner, K envs) and 0, 1, 2 env runners (K = 5)")
-    p.add_argument("--precisions", nargs="+", choices=["fp32", "bf16"], default=["fp32", "bf16"],
-                   help="DEPO learner precisions to compare with fp32 PPO (default fp32 bf16; bf16 is "
-                   "left out with a note where the learner device has no native bf16)")
-    p.add_argument("--num-gpus-per-learner", type=float, default=0, help="GPUs per learner (default 0: CPU)")
+    p.add_argument(
+        "--sweep",
+        action="store_true",
+        help="K = 1, 3, 5, 10 (1 env runner, K envs) and 0, 1, 2 env runners (K = 5)",
+    )
+    p.add_argument(
+        "--precisions",
+        nargs="+",
+        choices=["fp32", "bf16"],
+        default=["fp32", "bf16"],
+        help="DEPO learner precisions to compare with fp32 PPO (default fp32 bf16; bf16 is "
+        "left out with a note where the learner device has no native bf16)",
+    )
+    p.add_argument(
+        "--num-gpus-per-learner", type=float, default=0, help="GPUs per learner (default 0: CPU)"
+    )
     p.add_argument("--memory-probe", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.iterations < 1:
@@ -301,7 +333,12 @@ def main(argv=None):
     # PPO's and DEPO's env runners are alive at once (they take turns): give Ray
     # enough logical CPUs for both sets, whatever the cores.
     runners = 2 if args.sweep else args.num_env_runners
-    ray.init(address="local", num_cpus=max(args.num_cpus, 2 * runners), include_dashboard=False, log_to_driver=False)
+    ray.init(
+        address="local",
+        num_cpus=max(args.num_cpus, 2 * runners),
+        include_dashboard=False,
+        log_to_driver=False,
+    )
     try:
         if args.memory_probe:
             memory_probe(args)
@@ -314,8 +351,12 @@ def main(argv=None):
     finally:
         ray.shutdown()
     for name in [depo_name(x) for x in args.precisions]:
-        print(f"\n{name}'s cost against K (1 env runner x K envs), {name}/PPO ratios measured side by side:")
-        print(f"{'K':>3s}{'learn s':>9s}{'/K':>7s}{'learn x':>9s}{'iter x':>8s}{'sample x':>10s}{'peak MB':>9s}{'state MB':>9s}")
+        print(
+            f"\n{name}'s cost against K (1 env runner x K envs), {name}/PPO ratios measured side by side:"
+        )
+        print(
+            f"{'K':>3s}{'learn s':>9s}{'/K':>7s}{'learn x':>9s}{'iter x':>8s}{'sample x':>10s}{'peak MB':>9s}{'state MB':>9s}"
+        )
         for k, m in by_k.items():
             d, q = m[name], m["PPO"]
             print(
@@ -323,13 +364,17 @@ def main(argv=None):
                 f"{(d['steps'] / d['sample_s']) / (q['steps'] / q['sample_s']):9.2f}x{d['peak_mb']:9.0f}{d['state_mb']:9.1f}"
             )
         t = {k: m[name]["learn_s"] for k, m in by_k.items()}
-        print(f"learner time K=10 / K=5: {t[10] / t[5]:.2f} (linear: 2.00); K=5 / K=1: {t[5] / t[1]:.2f} (linear: 5.00)")
+        print(
+            f"learner time K=10 / K=5: {t[10] / t[5]:.2f} (linear: 2.00); K=5 / K=1: {t[5] / t[1]:.2f} (linear: 5.00)"
+        )
         print(f"\n{name} against env runners (K = 5):")
         print(f"{'runners':>8s}{'sample/s':>10s}{'sample x':>10s}{'iter s':>8s}{'iter x':>8s}")
         for n, m in by_runners.items():
             d, q = m[name], m["PPO"]
             sd, sq = d["steps"] / d["sample_s"], q["steps"] / q["sample_s"]
-            print(f"{n:8d}{sd:10.0f}{sd / sq:9.2f}x{d['total_s']:8.2f}{d['total_s'] / q['total_s']:7.2f}x")
+            print(
+                f"{n:8d}{sd:10.0f}{sd / sq:9.2f}x{d['total_s']:8.2f}{d['total_s'] / q['total_s']:7.2f}x"
+            )
 
 
 if __name__ == "__main__":

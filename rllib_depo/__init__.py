@@ -15,7 +15,9 @@ except ImportError:  # plotting results elsewhere: no Ray, no registration
 
     def __getattr__(name):
         if name in __all__:
-            raise ImportError(f"rllib_depo.{name} needs Ray RLlib and torch: pip install torch, then rllib-depo.")
+            raise ImportError(
+                f"rllib_depo.{name} needs Ray RLlib and torch: pip install torch, then rllib-depo."
+            )
         raise AttributeError(f"module 'rllib_depo' has no attribute {name!r}")
 
 else:

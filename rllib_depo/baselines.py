@@ -63,7 +63,11 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
     ppo.debugging(seed=depo_config.seed)
     # DEPO evaluates deterministically with one env copy per runner unless told
     # otherwise (see DEPOConfig.get_evaluation_config_object); PPO gets the same.
-    eval_overrides = dict(depo_config.evaluation_config or {}) if isinstance(depo_config.evaluation_config, dict) else {}
+    eval_overrides = (
+        dict(depo_config.evaluation_config or {})
+        if isinstance(depo_config.evaluation_config, dict)
+        else {}
+    )
     eval_overrides.setdefault("num_envs_per_env_runner", 1)
     eval_overrides.setdefault("explore", False)
     ppo.evaluation(

@@ -25,7 +25,9 @@ def unwrap_module(module):
     return module
 
 
-def log_member_episode_return(*, episode, env_runner, metrics_logger, env_index, rl_module, **kwargs):
+def log_member_episode_return(
+    *, episode, env_runner, metrics_logger, env_index, rl_module, **kwargs
+):
     """``on_episode_end``: credit the return of sub-env j's episode to member ``j mod K``.
 
     Logged only while members act on their own env copies (training sampling),
@@ -34,9 +36,13 @@ def log_member_episode_return(*, episode, env_runner, metrics_logger, env_index,
     module = unwrap_module(rl_module)
     if getattr(module, "policy_mode", "n/a") is not None or not hasattr(module, "num_policies"):
         return
-    ret = episode.get_return() + sum(c.get_return() for c in kwargs.get("prev_episode_chunks") or [])
+    ret = episode.get_return() + sum(
+        c.get_return() for c in kwargs.get("prev_episode_chunks") or []
+    )
     config = env_runner.config
-    window = max(1, int(math.ceil(config.metrics_num_episodes_for_smoothing / (config.num_env_runners or 1))))
+    window = max(
+        1, int(math.ceil(config.metrics_num_episodes_for_smoothing / (config.num_env_runners or 1)))
+    )
     member = env_index % module.num_policies
     metrics_logger.log_value(member_key(member, EPISODE_RETURN_MEAN), ret, window=window)
 
@@ -50,6 +56,10 @@ def log_member_steps(*, env_runner, metrics_logger, samples, **kwargs):
     steps = [0] * module.num_policies
     for episode in samples:
         if len(episode) > 0:
-            steps[int(episode.get_extra_model_outputs(MEMBER_INDEX_COLUMN, indices=0))] += len(episode)
+            steps[int(episode.get_extra_model_outputs(MEMBER_INDEX_COLUMN, indices=0))] += len(
+                episode
+            )
     for k, n in enumerate(steps):
-        metrics_logger.log_value(member_key(k, NUM_ENV_STEPS_SAMPLED_MEMBER), n, reduce="sum", clear_on_reduce=True)
+        metrics_logger.log_value(
+            member_key(k, NUM_ENV_STEPS_SAMPLED_MEMBER), n, reduce="sum", clear_on_reduce=True
+        )

@@ -231,7 +231,9 @@ class DEPOConfig(PPOConfig):
         super().evaluation(*args, **kwargs)
         if evaluation_policies is not NotProvided:
             self.evaluation_policies = (
-                (evaluation_policies,) if isinstance(evaluation_policies, str) else tuple(evaluation_policies)
+                (evaluation_policies,)
+                if isinstance(evaluation_policies, str)
+                else tuple(evaluation_policies)
             )
         return self
 
@@ -239,7 +241,9 @@ class DEPOConfig(PPOConfig):
         """(score the members?, aggregations to score in order, configured one last)."""
         configured = ENSEMBLE_EVAL if self.aggregation == "average" else self.aggregation
         chosen = set(self.evaluation_policies)
-        aggregations = [a for a in EVAL_AGGREGATIONS if a in chosen and a != configured] + [configured]
+        aggregations = [a for a in EVAL_AGGREGATIONS if a in chosen and a != configured] + [
+            configured
+        ]
         return "members" in chosen, aggregations
 
     @override(AlgorithmConfig)
@@ -251,13 +255,17 @@ class DEPOConfig(PPOConfig):
 
         # An AlgorithmConfig passed as a dict (RLlib's `default_resource_request` does):
         # its `to_dict()` holds the settings as written.
-        config_dict = config_dict.to_dict() if isinstance(config_dict, AlgorithmConfig) else dict(config_dict)
+        config_dict = (
+            config_dict.to_dict() if isinstance(config_dict, AlgorithmConfig) else dict(config_dict)
+        )
         if "model" in config_dict and config_dict["model"] == self.model:
             del config_dict["model"]  # the unused old-stack default, as `to_dict` writes it
         follows_k = config_dict.pop(_FOLLOWS_K, False)
         config_dict.pop("_num_envs_set_by_user", None)  # configs saved by rllib-depo 0.1.0
         for key in config_dict:
-            problem = unknown_key_message(str(key), type(self), f"{type(self).__name__} dict config")
+            problem = unknown_key_message(
+                str(key), type(self), f"{type(self).__name__} dict config"
+            )
             if problem:
                 raise ValueError(problem)
         super().update_from_dict(to_attribute_names(config_dict))
@@ -304,8 +312,12 @@ class DEPOConfig(PPOConfig):
         return pipeline
 
     @override(AlgorithmConfig)
-    def callbacks(self, *args, on_episode_end=NotProvided, on_sample_end=NotProvided, **kwargs) -> Self:
-        super().callbacks(*args, on_episode_end=on_episode_end, on_sample_end=on_sample_end, **kwargs)
+    def callbacks(
+        self, *args, on_episode_end=NotProvided, on_sample_end=NotProvided, **kwargs
+    ) -> Self:
+        super().callbacks(
+            *args, on_episode_end=on_episode_end, on_sample_end=on_sample_end, **kwargs
+        )
         # Keep DEPO's per-member logging first, next to the user's callbacks.
         for attr, fn in (
             ("callbacks_on_episode_end", log_member_episode_return),
@@ -472,13 +484,21 @@ class DEPOConfig(PPOConfig):
                 "policy. Set `.training(num_policies=K)` with an integer K >= 1 "
                 "(the paper uses 5)."
             )
-        if isinstance(self.tau, bool) or not isinstance(self.tau, (int, float)) or not 0.0 < self.tau <= 1.0:
+        if (
+            isinstance(self.tau, bool)
+            or not isinstance(self.tau, (int, float))
+            or not 0.0 < self.tau <= 1.0
+        ):
             self._value_error(
                 f"tau={self.tau!r} is outside (0, 1]: the delayed-update target of Eq. 21 "
                 "moves by tau toward the latest actor each iteration. Set "
                 "`.training(tau=...)` in (0, 1] (the paper uses 0.005)."
             )
-        user_k = (self._model_config or {}).get("num_policies") if isinstance(self._model_config, dict) else None
+        user_k = (
+            (self._model_config or {}).get("num_policies")
+            if isinstance(self._model_config, dict)
+            else None
+        )
         if user_k is not None and user_k != k:
             self._value_error(
                 f"model_config num_policies={user_k} disagrees with num_policies={k}. Set the "
@@ -527,9 +547,15 @@ class DEPOConfig(PPOConfig):
                 "to grad_clip on its own)."
             )
         if not isinstance(self.bounded_diversity, (bool, np.bool_)):
-            self._value_error(f"bounded_diversity={self.bounded_diversity!r} must be True or False.")
+            self._value_error(
+                f"bounded_diversity={self.bounded_diversity!r} must be True or False."
+            )
         policies = self.evaluation_policies
-        unknown = [p for p in (policies if isinstance(policies, (list, tuple)) else [policies]) if p not in EVALUATION_POLICIES]
+        unknown = [
+            p
+            for p in (policies if isinstance(policies, (list, tuple)) else [policies])
+            if p not in EVALUATION_POLICIES
+        ]
         if not isinstance(policies, (list, tuple)) or unknown:
             self._value_error(
                 f"evaluation_policies={policies!r}: {unknown or policies!r} not known; give a list of "
@@ -554,7 +580,11 @@ class DEPOConfig(PPOConfig):
                 "env-to-module connector with `.env_runners(env_to_module_connector=...)`."
             )
         if not self.use_diversity:
-            for name, default in (("fusion", "bisector"), ("use_dvn", True), ("use_delayed_update", True)):
+            for name, default in (
+                ("fusion", "bisector"),
+                ("use_dvn", True),
+                ("use_delayed_update", True),
+            ):
                 if getattr(self, name) != default:
                     self._value_error(
                         f"{name}={getattr(self, name)!r} has no effect with use_diversity=False: it "
@@ -577,7 +607,10 @@ class DEPOConfig(PPOConfig):
                 "use_value_replay=True with use_data_sharing=False: value replay re-estimates "
                 "advantages of other members' rows, which a member without sharing never sees."
             )
-        if not (isinstance(self.beta_window, int) and self.beta_window >= 1) or not self.beta_step >= 0:
+        if (
+            not (isinstance(self.beta_window, int) and self.beta_window >= 1)
+            or not self.beta_step >= 0
+        ):
             self._value_error(
                 f"beta_window={self.beta_window!r} must be an int >= 1 and beta_step={self.beta_step!r} >= 0."
             )
@@ -587,7 +620,9 @@ class DEPOConfig(PPOConfig):
                 "(1-beta) Z(g_t) + beta Z(g_d) points against the task gradient otherwise."
             )
         if self.fusion == "extra_loss" and not self.fusion_beta >= 0.0:
-            self._value_error(f"fusion_beta={self.fusion_beta!r} must be >= 0 for the extra-loss fusion.")
+            self._value_error(
+                f"fusion_beta={self.fusion_beta!r} must be >= 0 for the extra-loss fusion."
+            )
         if not self.in_evaluation and self.explore is False:
             self._value_error(
                 "explore=False in the training config: members must sample their own actions "
@@ -671,7 +706,9 @@ class DEPO(PPO):
         super().set_state(state)
         # A whole algorithm state (checkpoint) or one with remote runner states.
         if REMOTE_RESUME_STATE_KEY in state or TRAINING_ITERATION in state:
-            restore_remote_resume_states(self.env_runner_group, state.get(REMOTE_RESUME_STATE_KEY) or {})
+            restore_remote_resume_states(
+                self.env_runner_group, state.get(REMOTE_RESUME_STATE_KEY) or {}
+            )
         if COMPONENT_LEARNER_GROUP in state:
             weights = self.learner_group.get_weights()
 
@@ -680,12 +717,15 @@ class DEPO(PPO):
 
             for group in (self.env_runner_group, self.eval_env_runner_group):
                 if group is not None:
-                    group.foreach_env_runner(load, local_env_runner=group.local_env_runner is not None)
+                    group.foreach_env_runner(
+                        load, local_env_runner=group.local_env_runner is not None
+                    )
 
     # ---- evaluation: the Eq. 6 ensemble and every member ---------------------
 
     def _set_eval_policy_mode(self, mode) -> None:
         """Sets how the evaluation env runners' modules act (None: as configured)."""
+
         def set_mode(env_runner):
             unwrap_module(env_runner.module).set_policy_mode(mode)
 
@@ -719,7 +759,10 @@ class DEPO(PPO):
         try:
             for mode in (list(range(k)) if members else []) + aggregations:
                 if members and mode == aggregations[0]:
-                    returns = [results[f"member_{m}"].get(EPISODE_RETURN_MEAN, float("nan")) for m in range(k)]
+                    returns = [
+                        results[f"member_{m}"].get(EPISODE_RETURN_MEAN, float("nan"))
+                        for m in range(k)
+                    ]
                     self.set_selected_members(returns)
                 self._set_eval_policy_mode(mode)
                 # Each policy's episodes on their own: no mixing across modes.
@@ -759,13 +802,17 @@ class DEPO(PPO):
         """
         returns = np.asarray(member_returns, dtype=np.float64)
         if returns.shape != (self.config.num_policies,):
-            raise ValueError(f"need {self.config.num_policies} member returns, got {returns.shape}.")
+            raise ValueError(
+                f"need {self.config.num_policies} member returns, got {returns.shape}."
+            )
         elite, median = elite_and_median(returns)
 
         def select(module_holder):
             unwrap_module(module_holder).set_selected_members(elite, median)
 
-        self.learner_group.foreach_learner(lambda l: select(l.module[DEFAULT_MODULE_ID].unwrapped()))
+        self.learner_group.foreach_learner(
+            lambda l: select(l.module[DEFAULT_MODULE_ID].unwrapped())
+        )
         for group in (self.env_runner_group, self.eval_env_runner_group):
             if group is not None:
                 group.foreach_env_runner(

@@ -52,13 +52,19 @@ def _kinds(x: torch.Tensor) -> str:
     """Which non-finite values ``x`` holds: "inf", "-inf", "NaN", joined by "/"."""
     found = [
         name
-        for name, hit in (("inf", x == float("inf")), ("-inf", x == float("-inf")), ("NaN", torch.isnan(x)))
+        for name, hit in (
+            ("inf", x == float("inf")),
+            ("-inf", x == float("-inf")),
+            ("NaN", torch.isnan(x)),
+        )
         if bool(hit.any())
     ]
     return "/".join(found)
 
 
-def check_finite_inputs(obs: torch.Tensor, rewards: torch.Tensor, member: torch.Tensor, episodes=None) -> None:
+def check_finite_inputs(
+    obs: torch.Tensor, rewards: torch.Tensor, member: torch.Tensor, episodes=None
+) -> None:
     """Raises a ValueError naming the member and the quantity if a reward or observation is inf/NaN.
 
     One inf or NaN reward makes the GAE of its whole trajectory non-finite, and
@@ -157,7 +163,9 @@ class DEPOAdvantages(ConnectorV2):
             columns.update(self.compute(module, columns, device, episodes=episodes))
         return batch
 
-    def compute(self, module, columns: Dict[str, Any], device, episodes=None) -> Dict[str, torch.Tensor]:
+    def compute(
+        self, module, columns: Dict[str, Any], device, episodes=None
+    ) -> Dict[str, torch.Tensor]:
         """The new columns for one module's batch (tensors on ``device``).
 
         Raises a ValueError before any advantage is computed when a reward or an
@@ -181,17 +189,26 @@ class DEPOAdvantages(ConnectorV2):
         k = module.num_policies
         # (N, K): rows whose statistics member k's advantages are standardised over.
         own = member[:, None] == torch.arange(k, device=device)[None, :]
-        stats_mask = (mask[:, None] & own) if not self.use_data_sharing else mask[:, None].expand(-1, k)
+        stats_mask = (
+            (mask[:, None] & own) if not self.use_data_sharing else mask[:, None].expand(-1, k)
+        )
 
         # Task advantages with the behaviour critic (Eq. 10's A_{pi_i}).
         critic_values = module.critic_values(obs)  # (K, N)
         behaviour_values = critic_values[member, rows]
-        adv = objectives.gae(rewards, behaviour_values, terminateds, truncateds, self.gamma, self.lambda_)
+        adv = objectives.gae(
+            rewards, behaviour_values, terminateds, truncateds, self.gamma, self.lambda_
+        )
         out = {Postprocessing.VALUE_TARGETS: adv + behaviour_values}
         if self.use_value_replay:
             # Value replay: A_{pi_k} from member k's own critic on every row, (N, K).
             adv = objectives.gae(
-                rewards[:, None], critic_values.transpose(0, 1), terminateds, truncateds, self.gamma, self.lambda_
+                rewards[:, None],
+                critic_values.transpose(0, 1),
+                terminateds,
+                truncateds,
+                self.gamma,
+                self.lambda_,
             )
         if self.normalize_advantages:
             if adv.dim() == 1 and self.use_data_sharing:
@@ -203,7 +220,9 @@ class DEPOAdvantages(ConnectorV2):
                 adv = standardized if adv.dim() == 2 else standardized[rows, member]
         out[Postprocessing.ADVANTAGES] = adv
         if self.bootstrap_mask_prob > 0.0:
-            out[BOOTSTRAP_MASK] = torch.rand(obs.shape[0], k, device=device) < self.bootstrap_mask_prob
+            out[BOOTSTRAP_MASK] = (
+                torch.rand(obs.shape[0], k, device=device) < self.bootstrap_mask_prob
+            )
         means = module.actor_means(obs)  # (K, N, A)
         out[MEMBER_SPREAD_COLUMN] = objectives.diversity_reward(means, means).transpose(0, 1)
         outside = (means < module.action_low) | (means > module.action_high)
@@ -211,14 +230,18 @@ class DEPOAdvantages(ConnectorV2):
         if self.kl_reference == "own":
             # pi_k_old on every row, fixed for this iteration's epochs.
             out[OLD_MEANS] = means.transpose(0, 1).contiguous()
-            out[OLD_LOG_STD] = module.log_std.detach()[None].expand(obs.shape[0], -1, -1).contiguous()
+            out[OLD_LOG_STD] = (
+                module.log_std.detach()[None].expand(obs.shape[0], -1, -1).contiguous()
+            )
         if not self.use_diversity:
             return out
 
         # Diversity reward of every member on every row (Eq. 19, targets Eq. 21),
         # on executed (clipped) means with bounded_diversity.
         targets = module.actor_means(obs, target=True) if self.use_delayed_update else means
-        div_rewards = objectives.diversity_reward(module.executed(means), module.executed(targets)).transpose(0, 1)
+        div_rewards = objectives.diversity_reward(
+            module.executed(means), module.executed(targets)
+        ).transpose(0, 1)
         if self.use_dvn:
             div_values = module.dvn_values(obs).transpose(0, 1)  # (N, K)
             div_adv = objectives.gae(
@@ -232,6 +255,8 @@ class DEPOAdvantages(ConnectorV2):
             out[DIV_VALUE_TARGETS] = div_adv
         out[DIV_REWARDS] = div_rewards
         out[DIV_ADVANTAGES] = (
-            objectives.masked_standardize(div_adv, stats_mask) if self.normalize_advantages else div_adv
+            objectives.masked_standardize(div_adv, stats_mask)
+            if self.normalize_advantages
+            else div_adv
         )
         return out

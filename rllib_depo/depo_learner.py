@@ -30,7 +30,10 @@ class DEPOLearner(PPOLearner):
     @override(PPOLearner)
     def build(self) -> None:
         super().build()
-        if self._learner_connector is not None and self.config.add_default_connectors_to_learner_pipeline:
+        if (
+            self._learner_connector is not None
+            and self.config.add_default_connectors_to_learner_pipeline
+        ):
             self._learner_connector.remove(GeneralAdvantageEstimation)
             self._learner_connector.append(
                 DEPOAdvantages(
@@ -45,7 +48,9 @@ class DEPOLearner(PPOLearner):
                     bootstrap_mask_prob=(
                         self.config.bootstrap_mask_prob if self.config.use_bootstrap_masks else 0.0
                     ),
-                    kl_reference=self.config.kl_reference if self.config.use_kl_loss else "behaviour",
+                    kl_reference=self.config.kl_reference
+                    if self.config.use_kl_loss
+                    else "behaviour",
                 )
             )
         # Adapted beta of the "extra_loss"/"adaptive_bisector" fusions, and each
@@ -57,7 +62,9 @@ class DEPOLearner(PPOLearner):
                 dtype=np.float32,
             )
         )
-        self.depo_diversity_history: Dict[ModuleID, List[np.ndarray]] = LambdaDefaultDict(lambda module_id: [])
+        self.depo_diversity_history: Dict[ModuleID, List[np.ndarray]] = LambdaDefaultDict(
+            lambda module_id: []
+        )
         # PPO's per-module KL coefficients, one per member here: a (K,) tensor each,
         # adapted by `_update_module_kl_coeff` (PPO's hook) and checkpointed.
         self.curr_kl_coeffs_per_module: Dict[ModuleID, Any] = LambdaDefaultDict(

@@ -132,7 +132,9 @@ def _capture_layer(layer) -> Dict[str, Tuple[str, bytes]]:
     mujoco = _mujoco()
     out = {}
     for name, value in vars(layer).items():
-        if name in _STATIC_ATTRS or isinstance(value, (gym.Env, gym.vector.VectorEnv, gym.Space) + _CODE_TYPES):
+        if name in _STATIC_ATTRS or isinstance(
+            value, (gym.Env, gym.vector.VectorEnv, gym.Space) + _CODE_TYPES
+        ):
             continue
         if mujoco is not None and isinstance(value, mujoco.MjModel):
             continue  # Static (an env that edits its model at run time is not covered).
@@ -144,7 +146,9 @@ def _capture_layer(layer) -> Dict[str, Tuple[str, bytes]]:
         try:
             out[name] = ("pickle", pickle.dumps(value))
         except Exception as e:  # noqa: BLE001 - any pickling failure means "cannot capture".
-            raise _Uncapturable(f"{type(layer).__name__}.{name} ({type(value).__name__}) cannot be pickled: {e}")
+            raise _Uncapturable(
+                f"{type(layer).__name__}.{name} ({type(value).__name__}) cannot be pickled: {e}"
+            )
     return out
 
 
@@ -164,7 +168,9 @@ def _restore_layer(layer, attrs: Dict[str, Tuple[str, bytes]]) -> None:
         # In place where possible: other objects may hold references to these.
         if isinstance(current, np.random.Generator) and isinstance(saved, np.random.Generator):
             current.bit_generator.state = saved.bit_generator.state
-        elif isinstance(current, np.random.RandomState) and isinstance(saved, np.random.RandomState):
+        elif isinstance(current, np.random.RandomState) and isinstance(
+            saved, np.random.RandomState
+        ):
             current.set_state(saved.get_state())
         elif isinstance(current, random.Random) and isinstance(saved, random.Random):
             current.setstate(saved.getstate())
@@ -197,7 +203,9 @@ def capture_vector_env(env) -> Dict[str, Any]:
     subs = []
     for sub in sub_envs:
         sub_layers = _layers(sub)
-        subs.append({"types": _signature(sub_layers), "layers": [_capture_layer(l) for l in sub_layers]})
+        subs.append(
+            {"types": _signature(sub_layers), "layers": [_capture_layer(l) for l in sub_layers]}
+        )
     return {
         "types": _signature(layers),
         "layers": [_capture_layer(l) for l in layers],
@@ -209,7 +217,11 @@ def restore_vector_env(env, state: Dict[str, Any]) -> Optional[str]:
     """Loads `capture_vector_env`'s output into ``env``; returns why not, if it cannot."""
     layers = _layers(env)
     sub_envs = getattr(layers[-1], "envs", None)
-    if _signature(layers) != state["types"] or sub_envs is None or len(sub_envs) != len(state["sub_envs"]):
+    if (
+        _signature(layers) != state["types"]
+        or sub_envs is None
+        or len(sub_envs) != len(state["sub_envs"])
+    ):
         return "the checkpoint's vector env has a different structure or number of sub-envs"
     sub_layers = [_layers(sub) for sub in sub_envs]
     for sub, saved in zip(sub_layers, state["sub_envs"]):
@@ -298,12 +310,17 @@ class DEPOEnvRunner(SingleAgentEnvRunner):
 
     def _set_resume_state(self, resume: Dict[str, Any]) -> None:
         if resume.get("version") != _FORMAT_VERSION:
-            logger.warning("DEPO: ignoring an env runner resume state of unknown format %r.", resume.get("version"))
+            logger.warning(
+                "DEPO: ignoring an env runner resume state of unknown format %r.",
+                resume.get("version"),
+            )
             return
         # Only into the runner the state came from (RLlib also pushes the local
         # runner's state into restarted remote runners and, in `Algorithm.set_state`,
         # into the local evaluation runner).
-        if resume["worker_index"] != self.worker_index or resume["in_evaluation"] != bool(self.config.in_evaluation):
+        if resume["worker_index"] != self.worker_index or resume["in_evaluation"] != bool(
+            self.config.in_evaluation
+        ):
             return
         set_rng_state(resume["rng"])
         if self.env is None:

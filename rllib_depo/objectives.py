@@ -106,7 +106,9 @@ def cosine_similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     norm_a = a.norm(dim=-1)
     norm_b = b.norm(dim=-1)
     cos = (a * b).sum(dim=-1) / (norm_a.clamp_min(_FUSION_EPS) * norm_b.clamp_min(_FUSION_EPS))
-    return torch.where((norm_a <= _FUSION_EPS) | (norm_b <= _FUSION_EPS), torch.zeros_like(cos), cos)
+    return torch.where(
+        (norm_a <= _FUSION_EPS) | (norm_b <= _FUSION_EPS), torch.zeros_like(cos), cos
+    )
 
 
 @torch.no_grad()
@@ -129,7 +131,9 @@ def ensemble_average(actions: torch.Tensor, dim: int = 0) -> torch.Tensor:
     return actions.mean(dim=dim)
 
 
-def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+def gaussian_log_prob(
+    actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
+) -> torch.Tensor:
     """log pi(a|s) of a diagonal Gaussian, summed over the last (action) dim."""
     z = (actions - mean) * torch.exp(-log_std)
     return (-0.5 * z.pow(2) - log_std - 0.5 * _LOG_2PI).sum(-1)
@@ -213,16 +217,20 @@ def masked_standardize(x: torch.Tensor, mask: torch.Tensor, dim: int = 0) -> tor
     return (x - mean) / var.sqrt().clamp_min(1e-4)
 
 
-def extra_loss_fusion(task_grad: torch.Tensor, div_grad: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
-    """"Extra Loss" ablation (Sec. 4.4, Hong et al. 2018): ``g = g_t + beta * g_d``.
+def extra_loss_fusion(
+    task_grad: torch.Tensor, div_grad: torch.Tensor, beta: torch.Tensor
+) -> torch.Tensor:
+    """ "Extra Loss" ablation (Sec. 4.4, Hong et al. 2018): ``g = g_t + beta * g_d``.
 
     ``beta`` has the leading shape of the gradients (one value per member).
     """
     return task_grad + beta.unsqueeze(-1) * div_grad
 
 
-def adaptive_bisector_fusion(task_grad: torch.Tensor, div_grad: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
-    """"w/ Ada. Div." ablation (Table 4): direction ``d = Z((1-beta) Z(g_t) + beta Z(g_d))``.
+def adaptive_bisector_fusion(
+    task_grad: torch.Tensor, div_grad: torch.Tensor, beta: torch.Tensor
+) -> torch.Tensor:
+    """ "w/ Ada. Div." ablation (Table 4): direction ``d = Z((1-beta) Z(g_t) + beta Z(g_d))``.
 
     The magnitude is ``(1-beta) g_t.d + beta g_d.d``: unlike Eq. 20 the diversity
     projection is not bounded by the task's (no min), as the paper describes.
@@ -232,10 +240,14 @@ def adaptive_bisector_fusion(task_grad: torch.Tensor, div_grad: torch.Tensor, be
     b = beta.unsqueeze(-1)
     norm_t = task_grad.norm(dim=-1, keepdim=True)
     norm_d = div_grad.norm(dim=-1, keepdim=True)
-    combo = (1.0 - b) * task_grad / norm_t.clamp_min(_FUSION_EPS) + b * div_grad / norm_d.clamp_min(_FUSION_EPS)
+    combo = (1.0 - b) * task_grad / norm_t.clamp_min(_FUSION_EPS) + b * div_grad / norm_d.clamp_min(
+        _FUSION_EPS
+    )
     norm_c = combo.norm(dim=-1, keepdim=True)
     d = combo / norm_c.clamp_min(_FUSION_EPS)
-    magnitude = (1.0 - b) * (task_grad * d).sum(-1, keepdim=True) + b * (div_grad * d).sum(-1, keepdim=True)
+    magnitude = (1.0 - b) * (task_grad * d).sum(-1, keepdim=True) + b * (div_grad * d).sum(
+        -1, keepdim=True
+    )
     degenerate = (norm_t <= _FUSION_EPS) | (norm_d <= _FUSION_EPS) | (norm_c <= 1e-6)
     return torch.where(degenerate, task_grad, magnitude * d)
 

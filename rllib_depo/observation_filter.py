@@ -78,5 +78,7 @@ def install_mean_std_filter(config):
         overrides["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=False)
         config.evaluation(evaluation_config=overrides)
     else:  # an AlgorithmConfig given as evaluation_config
-        overrides.env_runners(env_to_module_connector=MeanStdFilterConnector(inner, update_stats=False))
+        overrides.env_runners(
+            env_to_module_connector=MeanStdFilterConnector(inner, update_stats=False)
+        )
     return config

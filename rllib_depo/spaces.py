@@ -67,7 +67,9 @@ def probe_env_spaces(config: AlgorithmConfig):
     try:
         from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
-        if isinstance(getattr(env, "unwrapped", env), MultiAgentEnv) or isinstance(env, MultiAgentEnv):
+        if isinstance(getattr(env, "unwrapped", env), MultiAgentEnv) or isinstance(
+            env, MultiAgentEnv
+        ):
             raise ValueError(_multi_agent_message(env_spec))
         return env.observation_space, env.action_space
     finally:
@@ -96,6 +98,9 @@ def probe_module_spaces(config: AlgorithmConfig):
     obs_space, act_space = probe_env_spaces(config)
     from ray.rllib.env import INPUT_ENV_SINGLE_SPACES, INPUT_ENV_SPACES
 
-    spaces = {INPUT_ENV_SINGLE_SPACES: (obs_space, act_space), INPUT_ENV_SPACES: (obs_space, act_space)}
+    spaces = {
+        INPUT_ENV_SINGLE_SPACES: (obs_space, act_space),
+        INPUT_ENV_SPACES: (obs_space, act_space),
+    }
     pipeline = config.build_env_to_module_connector(spaces=spaces)
     return pipeline.observation_space, act_space

@@ -34,7 +34,9 @@ def build(batch=450, config_cls=None, **training):
 
 
 def shared_batch(learner, episodes):
-    out = learner._learner_connector(rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={})
+    out = learner._learner_connector(
+        rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
+    )
     return {k: torch.as_tensor(v) for k, v in out[DEFAULT_MODULE_ID].items()}
 
 
@@ -46,7 +48,9 @@ def losses(learner, batch):
     module = module_of(learner)
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
     fwd = module.forward_train(batch)
-    task = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    task = learner.compute_loss_for_module(
+        module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd
+    )
     div = learner._depo_minibatch[DEFAULT_MODULE_ID].div_loss
     return task, div
 
@@ -61,9 +65,13 @@ def actor_grad(learner, batch, which="task", member=0):
 
 def perturb_rows(batch, rows):
     moved = dict(batch)
-    moved[Postprocessing.ADVANTAGES] = torch.where(rows, batch[Postprocessing.ADVANTAGES] + 3.0, batch[Postprocessing.ADVANTAGES])
+    moved[Postprocessing.ADVANTAGES] = torch.where(
+        rows, batch[Postprocessing.ADVANTAGES] + 3.0, batch[Postprocessing.ADVANTAGES]
+    )
     if DIV_ADVANTAGES in batch:
-        moved[DIV_ADVANTAGES] = torch.where(rows[:, None], batch[DIV_ADVANTAGES] - 2.0, batch[DIV_ADVANTAGES])
+        moved[DIV_ADVANTAGES] = torch.where(
+            rows[:, None], batch[DIV_ADVANTAGES] - 2.0, batch[DIV_ADVANTAGES]
+        )
     return moved
 
 
@@ -73,7 +81,10 @@ def test_without_sharing_member_k_ignores_other_members_rows(sharing):
     batch = shared_batch(learner, eps)
     others = batch[MEMBER_INDEX_COLUMN] != 0
     for which in ("task", "div"):
-        same = torch.allclose(actor_grad(learner, batch, which), actor_grad(learner, perturb_rows(batch, others), which))
+        same = torch.allclose(
+            actor_grad(learner, batch, which),
+            actor_grad(learner, perturb_rows(batch, others), which),
+        )
         assert same != sharing, which
 
 
@@ -87,8 +98,12 @@ def test_bootstrap_masks_give_each_member_its_own_subset():
         for j in range(i + 1, K):
             assert not torch.equal(mask[:, i], mask[:, j])
     # Member 0's gradients ignore rows outside its subset, not those inside.
-    assert torch.allclose(actor_grad(learner, batch), actor_grad(learner, perturb_rows(batch, ~mask[:, 0])))
-    assert not torch.allclose(actor_grad(learner, batch), actor_grad(learner, perturb_rows(batch, mask[:, 0])))
+    assert torch.allclose(
+        actor_grad(learner, batch), actor_grad(learner, perturb_rows(batch, ~mask[:, 0]))
+    )
+    assert not torch.allclose(
+        actor_grad(learner, batch), actor_grad(learner, perturb_rows(batch, mask[:, 0]))
+    )
 
 
 def _gae(rewards, values, gamma, lam):
@@ -109,10 +124,14 @@ def test_value_replay_takes_member_ks_advantages_from_member_ks_critic():
     for k in range(K):
         ref = []
         for ep in eps:
-            v = numpy_member_forward(module.critic, k, np.asarray(ep.get_observations(slice(0, len(ep) + 1))))[:, 0]
+            v = numpy_member_forward(
+                module.critic, k, np.asarray(ep.get_observations(slice(0, len(ep) + 1)))
+            )[:, 0]
             if ep.is_terminated:
                 v[-1] = 0.0
-            ref.append(_gae(np.asarray(ep.get_rewards(), dtype=np.float64), v, cfg.gamma, cfg.lambda_))
+            ref.append(
+                _gae(np.asarray(ep.get_rewards(), dtype=np.float64), v, cfg.gamma, cfg.lambda_)
+            )
         np.testing.assert_allclose(adv[valid, k], np.concatenate(ref), rtol=2e-4, atol=2e-4)
 
 
@@ -131,7 +150,9 @@ def test_without_dvn_the_diversity_advantage_is_the_discounted_diversity_return(
             g[t] = running
         ref.append(g)
         start += n
-    np.testing.assert_allclose(batch[DIV_ADVANTAGES].numpy()[valid], np.concatenate(ref), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        batch[DIV_ADVANTAGES].numpy()[valid], np.concatenate(ref), rtol=1e-4, atol=1e-5
+    )
     module = module_of(learner)
     before = [p.detach().clone() for p in module.dvn.parameters()]
     learner.update(episodes=copy.deepcopy(eps), num_epochs=1, minibatch_size=450)
@@ -166,7 +187,9 @@ def test_two_side_clip_switch_changes_only_the_surrogate(tsc):
     adv = batch[Postprocessing.ADVANTAGES].numpy()
     eps_clip = cfg.clip_param
     for k in range(K):
-        logp = numpy_gaussian_logp(act, numpy_member_forward(module.actor, k, obs), module.log_std[k].detach().numpy())
+        logp = numpy_gaussian_logp(
+            act, numpy_member_forward(module.actor, k, obs), module.log_std[k].detach().numpy()
+        )
         rho = np.exp(logp - batch[Columns.ACTION_LOGP].numpy())
         if tsc:
             surr = np.clip(rho, 0, 1 + eps_clip) * adv
@@ -227,14 +250,19 @@ def test_without_diversity_only_the_task_gradient_trains_the_actor():
     ref = torch.autograd.grad(task, params, retain_graph=True)
     grads = learner.compute_gradients({DEFAULT_MODULE_ID: task})
     for p, g in zip(params, ref):  # the task gradient, up to per-member clipping
-        cos = torch.nn.functional.cosine_similarity(grads[p].reshape(K, -1), g.reshape(K, -1), dim=1)
+        cos = torch.nn.functional.cosine_similarity(
+            grads[p].reshape(K, -1), g.reshape(K, -1), dim=1
+        )
         assert torch.all(cos > 0.9999)
 
 
 @pytest.mark.parametrize(
     "training, absent",
     [
-        (dict(use_diversity=False), {"diversity_loss", "dvn_loss", "diversity_reward_mean", "objective_similarity"}),
+        (
+            dict(use_diversity=False),
+            {"diversity_loss", "dvn_loss", "diversity_reward_mean", "objective_similarity"},
+        ),
         (dict(use_dvn=False), {"dvn_loss"}),
         (dict(), set()),
     ],
@@ -242,9 +270,19 @@ def test_without_diversity_only_the_task_gradient_trains_the_actor():
 def test_metrics_a_run_does_not_compute_are_not_logged(training, absent):
     # A logged 0 would read as a measured "no diversity" in results and plots.
     cfg, learner, eps = build(**training)
-    stats = learner.update(episodes=copy.deepcopy(eps), num_epochs=1, minibatch_size=450)[DEFAULT_MODULE_ID]
-    per_member = {"task_loss", "vf_loss", "kl", "mean_ratio", "diversity_loss", "dvn_loss",
-                  "diversity_reward_mean", "objective_similarity"}
+    stats = learner.update(episodes=copy.deepcopy(eps), num_epochs=1, minibatch_size=450)[
+        DEFAULT_MODULE_ID
+    ]
+    per_member = {
+        "task_loss",
+        "vf_loss",
+        "kl",
+        "mean_ratio",
+        "diversity_loss",
+        "dvn_loss",
+        "diversity_reward_mean",
+        "objective_similarity",
+    }
     for name in per_member:
         for k in range(K):
             assert (f"member_{k}/{name}" in stats) == (name not in absent), (name, k)
@@ -259,7 +297,9 @@ def test_ippo_is_depo_without_sharing_diversity_or_tsc():
     assert (cfg.use_data_sharing, cfg.use_diversity, cfg.use_two_side_clip) == (False, False, False)
     batch = shared_batch(learner, eps)
     others = batch[MEMBER_INDEX_COLUMN] != 0
-    assert torch.allclose(actor_grad(learner, batch), actor_grad(learner, perturb_rows(batch, others)))
+    assert torch.allclose(
+        actor_grad(learner, batch), actor_grad(learner, perturb_rows(batch, others))
+    )
 
 
 @pytest.mark.parametrize(
@@ -267,10 +307,19 @@ def test_ippo_is_depo_without_sharing_diversity_or_tsc():
     [
         (dict(fusion="sum"), "fusion='sum' is unknown"),
         (dict(aggregation="mode"), "aggregation='mode' is unknown"),
-        (dict(use_bootstrap_masks=True, use_data_sharing=False), "use_bootstrap_masks=True with use_data_sharing=False"),
+        (
+            dict(use_bootstrap_masks=True, use_data_sharing=False),
+            "use_bootstrap_masks=True with use_data_sharing=False",
+        ),
         (dict(use_bootstrap_masks=True, bootstrap_mask_prob=0.0), "bootstrap_mask_prob=0.0"),
-        (dict(use_value_replay=True, use_data_sharing=False), "use_value_replay=True with use_data_sharing=False"),
-        (dict(use_diversity=False, fusion="extra_loss"), "fusion='extra_loss' has no effect with use_diversity=False"),
+        (
+            dict(use_value_replay=True, use_data_sharing=False),
+            "use_value_replay=True with use_data_sharing=False",
+        ),
+        (
+            dict(use_diversity=False, fusion="extra_loss"),
+            "fusion='extra_loss' has no effect with use_diversity=False",
+        ),
         (dict(use_diversity=False, use_dvn=False), "use_dvn=False has no effect"),
         (dict(beta_window=0), "beta_window=0"),
         (dict(fusion="adaptive_bisector", fusion_beta=3.0), "fusion_beta=3.0 must lie in"),
@@ -316,6 +365,8 @@ def test_huge_ratios_on_rows_a_member_skips_do_not_make_nan():
     # Behaviour log-probs far below member 0's on rows member 0 does not train on:
     # pi_0 / pi_i overflows float32 there.
     others = batch[MEMBER_INDEX_COLUMN] != 0
-    batch[Columns.ACTION_LOGP] = torch.where(others, batch[Columns.ACTION_LOGP] - 200.0, batch[Columns.ACTION_LOGP])
+    batch[Columns.ACTION_LOGP] = torch.where(
+        others, batch[Columns.ACTION_LOGP] - 200.0, batch[Columns.ACTION_LOGP]
+    )
     g = actor_grad(learner, batch, "task", member=0)
     assert torch.isfinite(g).all() and g.abs().sum() > 0

@@ -32,7 +32,12 @@ TABLE6 = {
 def run_cli(*args, timeout=600):
     """The CLI as a user runs it: a new process, its exit code, stdout and stderr."""
     p = subprocess.run(
-        [sys.executable, "-m", "rllib_depo", *args], capture_output=True, text=True, timeout=timeout, env=child_env(), cwd=ROOT
+        [sys.executable, "-m", "rllib_depo", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=child_env(),
+        cwd=ROOT,
     )
     return p.returncode, p.stdout, p.stderr
 
@@ -59,7 +64,7 @@ def test_tuned_examples_are_what_generate_py_writes(tmp_path):
 def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, path):
     from rllib_depo.tools.tuned_examples import load_experiments, prepare
 
-    (name, spec), = load_experiments(path).items()
+    ((name, spec),) = load_experiments(path).items()
     env = spec["env"].split("-")[0]
     lr, lam, epochs = TABLE6[env]
     with open(path) as f:
@@ -72,8 +77,15 @@ def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, pa
         dict(exp.config, env=exp.env, num_env_runners=0, evaluation_num_env_runners=0)
     )
     assert (config.lr, config.lambda_, config.num_epochs) == (lr, lam, epochs)
-    assert (config.train_batch_size, config.minibatch_size, config.gamma, config.grad_clip) == (10000, 1024, 0.99, 10.0)
-    assert config.num_envs_per_env_runner * config.rollout_fragment_length * 10 == 10000  # Table 7: 10 workers x 200
+    assert (config.train_batch_size, config.minibatch_size, config.gamma, config.grad_clip) == (
+        10000,
+        1024,
+        0.99,
+        10.0,
+    )
+    assert (
+        config.num_envs_per_env_runner * config.rollout_fragment_length * 10 == 10000
+    )  # Table 7: 10 workers x 200
     assert config.model_config["fcnet_hiddens"] == [256, 256]
     algo = config.build_algo()
     try:
@@ -93,7 +105,17 @@ def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, pa
 def small_run(tmp_path_factory):
     """One iteration of the small tuned example through the CLI, in its own process."""
     storage = tmp_path_factory.mktemp("cli_results")
-    code, out, err = run_cli("train", "file", SMALL, "--stop", '{"training_iteration": 1}', "--storage-path", str(storage), "--num-cpus", "2")
+    code, out, err = run_cli(
+        "train",
+        "file",
+        SMALL,
+        "--stop",
+        '{"training_iteration": 1}',
+        "--storage-path",
+        str(storage),
+        "--num-cpus",
+        "2",
+    )
     return storage, code, out, err
 
 
@@ -117,10 +139,17 @@ def _checkpoint(small_run):
 
 
 def test_evaluate_prints_finite_returns_for_every_policy(small_run):
-    code, out, err = run_cli("evaluate", _checkpoint(small_run), "--episodes", "2", "--aggregation", "all")
+    code, out, err = run_cli(
+        "evaluate", _checkpoint(small_run), "--episodes", "2", "--aggregation", "all"
+    )
     assert code == 0, err[-3000:]
     returns = dict(re.findall(r"^\s*(\S+): return (\S+) \+-", out, flags=re.M))
-    assert set(returns) == {f"member_{k}" for k in range(5)} | {"ensemble", "median", "elite", "voting"}, out
+    assert set(returns) == {f"member_{k}" for k in range(5)} | {
+        "ensemble",
+        "median",
+        "elite",
+        "voting",
+    }, out
     assert all(math.isfinite(float(v)) and float(v) > 0 for v in returns.values()), returns
     # The elite member is the best-scoring member (scored here: the checkpoint never evaluated).
     elite = int(re.search(r"elite (\d+)", out).group(1))
@@ -132,14 +161,18 @@ def test_evaluate_prints_finite_returns_for_every_policy(small_run):
 def _can_render():
     code = "import gymnasium as g; e = g.make('InvertedPendulum-v5', render_mode='rgb_array'); e.reset(); assert e.render().any()"
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == 0
+    return (
+        subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == 0
+    )
 
 
 def test_evaluate_one_member_and_write_a_gif(small_run, tmp_path):
     if not _can_render():
         pytest.skip("MuJoCo cannot render offscreen here (needs EGL or OSMesa)")
     gif = tmp_path / "episode.gif"
-    code, out, err = run_cli("evaluate", _checkpoint(small_run), "--episodes", "1", "--member", "2", "--video", str(gif))
+    code, out, err = run_cli(
+        "evaluate", _checkpoint(small_run), "--episodes", "1", "--member", "2", "--video", str(gif)
+    )
     assert code == 0, err[-3000:]
     assert re.search(r"member_2: return [0-9.]+", out), out
     from PIL import Image
@@ -162,8 +195,21 @@ def test_plot_writes_a_png_from_the_cli_run(small_run, tmp_path):
 
 @pytest.mark.slow
 def test_resume_continues_a_killed_training_run_from_its_checkpoint(tmp_path):
-    args = ["train", "file", SMALL, "--storage-path", str(tmp_path), "--checkpoint-freq", "1", "--num-cpus", "1",
-            "--stop", '{"training_iteration": 4}', "--config", '{"min_time_s_per_iteration": 2, "evaluation_interval": null}']
+    args = [
+        "train",
+        "file",
+        SMALL,
+        "--storage-path",
+        str(tmp_path),
+        "--checkpoint-freq",
+        "1",
+        "--num-cpus",
+        "1",
+        "--stop",
+        '{"training_iteration": 4}',
+        "--config",
+        '{"min_time_s_per_iteration": 2, "evaluation_interval": null}',
+    ]
     exp_dir = tmp_path / "inverted-pendulum-depo"
     kill_after_checkpoints([sys.executable, "-m", "rllib_depo", *args], exp_dir, 2)
     killed_at = len(checkpoint_dirs(exp_dir))
@@ -196,7 +242,9 @@ def _copy_run(small_run, tmp_path):
     return dst
 
 
-def test_resume_says_which_checkpoint_a_trial_continues_from_when_tunes_state_is_stale(small_run, tmp_path):
+def test_resume_says_which_checkpoint_a_trial_continues_from_when_tunes_state_is_stale(
+    small_run, tmp_path
+):
     """Tune's state saved before the newest checkpoint was registered: said, not silent."""
     from ray.tune.experiment.trial import Trial
     from ray.tune.utils.serialization import TuneFunctionEncoder
@@ -213,7 +261,11 @@ def test_resume_says_which_checkpoint_a_trial_continues_from_when_tunes_state_is
     for name in ("rllib_checkpoint.json", "algorithm_state.pkl"):
         open(os.path.join(trial_dir, "checkpoint_000001", name), "w").close()
     notes = check_resume_state(str(exp_dir))
-    assert len(notes) == 1 and "continues from checkpoint_000000" in notes[0] and "checkpoint_000001" in notes[0]
+    assert (
+        len(notes) == 1
+        and "continues from checkpoint_000000" in notes[0]
+        and "checkpoint_000001" in notes[0]
+    )
     # Tune's state registered no checkpoint at all: the trial restarts, and says so.
     trial_json, runtime = state["trial_data"][0]
     trial = Trial.from_json_state(trial_json, stub=True)
@@ -243,8 +295,17 @@ def test_resume_with_an_unreadable_tune_state_says_so_and_does_not_hang(small_ru
     os.remove(older)
     os.replace(state_file + ".unreadable", state_file)
     code, out, err = run_cli(
-        "train", "file", SMALL, "--stop", '{"training_iteration": 1}', "--storage-path", str(tmp_path),
-        "--num-cpus", "2", "--resume", timeout=300,
+        "train",
+        "file",
+        SMALL,
+        "--stop",
+        '{"training_iteration": 1}',
+        "--storage-path",
+        str(tmp_path),
+        "--num-cpus",
+        "2",
+        "--resume",
+        timeout=300,
     )
     assert code == 0, err[-3000:]
     assert "experiment state is unreadable" in out and "restarts every trial" in out, out
@@ -266,19 +327,54 @@ GOOD = "exp:\n  env: Pendulum-v1\n  run: DEPO\n  stop: {training_iteration: 1}\n
 @pytest.mark.parametrize(
     "text, expected",
     [
-        (GOOD.replace("num_policies", "num_polices"), ["unknown config key 'num_polices'", "Did you mean 'num_policies'", "exp.yaml"]),
-        (GOOD.replace("training_iteration", "training_iterations"), ["unknown stop key 'training_iterations'", "Did you mean 'training_iteration'"]),
-        (GOOD.replace("stop: {training_iteration: 1}", "stop: {env_runners: {episode_reward_mean: 10}}"), ["env_runners/episode_reward_mean", "env_runners/episode_return_mean"]),
+        (
+            GOOD.replace("num_policies", "num_polices"),
+            ["unknown config key 'num_polices'", "Did you mean 'num_policies'", "exp.yaml"],
+        ),
+        (
+            GOOD.replace("training_iteration", "training_iterations"),
+            ["unknown stop key 'training_iterations'", "Did you mean 'training_iteration'"],
+        ),
+        (
+            GOOD.replace(
+                "stop: {training_iteration: 1}", "stop: {env_runners: {episode_reward_mean: 10}}"
+            ),
+            ["env_runners/episode_reward_mean", "env_runners/episode_return_mean"],
+        ),
         (GOOD.replace("Pendulum-v1", "Hoper-v5"), ["env 'Hoper-v5' does not exist", "Hopper-v5"]),
-        (GOOD.replace("run: DEPO", "run: DEPOO"), ["`run: DEPOO` is not a registered trainable", "Did you mean 'DEPO'"]),
-        (GOOD.replace("Pendulum-v1", "CartPole-v1"), ["continuous (Box) action space", "Discrete(2)"]),
+        (
+            GOOD.replace("run: DEPO", "run: DEPOO"),
+            ["`run: DEPOO` is not a registered trainable", "Did you mean 'DEPO'"],
+        ),
+        (
+            GOOD.replace("Pendulum-v1", "CartPole-v1"),
+            ["continuous (Box) action space", "Discrete(2)"],
+        ),
         (GOOD.replace("num_policies: 2", "num_policies: 0"), ["num_policies=0", "K >= 1"]),
-        (GOOD.replace("num_policies: 2", "num_policies: 2, model: {fcnet_hiddens: [8]}"), ["'model'", "model_config"]),
-        (GOOD.replace("  run: DEPO\n", "  run: DEPO\n  confg: {}\n"), ["unknown key 'confg'", "Did you mean 'config'"]),
+        (
+            GOOD.replace("num_policies: 2", "num_policies: 2, model: {fcnet_hiddens: [8]}"),
+            ["'model'", "model_config"],
+        ),
+        (
+            GOOD.replace("  run: DEPO\n", "  run: DEPO\n  confg: {}\n"),
+            ["unknown key 'confg'", "Did you mean 'config'"],
+        ),
         ("exp: [1, 2\n", ["is not valid YAML"]),
         ("- just a list\n", ["must map experiment names"]),
     ],
-    ids=["config-key", "stop-key", "nested-stop-key", "env", "run", "action-space", "K", "old-model-key", "experiment-key", "bad-yaml", "not-a-mapping"],
+    ids=[
+        "config-key",
+        "stop-key",
+        "nested-stop-key",
+        "env",
+        "run",
+        "action-space",
+        "K",
+        "old-model-key",
+        "experiment-key",
+        "bad-yaml",
+        "not-a-mapping",
+    ],
 )
 def test_bad_tuned_example_is_one_clear_message(tmp_path, capsys, text, expected):
     assert main(["train", "file", _write(tmp_path, text)]) == EXIT_USAGE
@@ -293,16 +389,32 @@ def test_config_overrides_merge_into_nested_mappings():
 
     path = os.path.join(TUNED, "hopper-ppo.yaml")
     ((name, spec),) = load_experiments(path).items()
-    exp = prepare(name, spec, path, config_overrides={"model_config": {"fcnet_activation": "tanh"}, "evaluation_config": {"explore": True}})
+    exp = prepare(
+        name,
+        spec,
+        path,
+        config_overrides={
+            "model_config": {"fcnet_activation": "tanh"},
+            "evaluation_config": {"explore": True},
+        },
+    )
     model = exp.config["_model_config"]
-    assert model == {"fcnet_hiddens": [256, 256], "fcnet_activation": "tanh", "free_log_std": True, "vf_share_layers": False}
+    assert model == {
+        "fcnet_hiddens": [256, 256],
+        "fcnet_activation": "tanh",
+        "free_log_std": True,
+        "vf_share_layers": False,
+    }
     assert exp.config["evaluation_config"] == {"explore": True, "num_envs_per_env_runner": 1}
 
 
 def test_old_style_aliases_and_nested_model_config_are_accepted(tmp_path):
     from rllib_depo.tools.tuned_examples import load_experiments, prepare
 
-    text = GOOD.replace("num_policies: 2", "num_policies: 2, num_workers: 0, lambda: 0.9, evaluation_config: {model_config: {fcnet_hiddens: [8]}}")
+    text = GOOD.replace(
+        "num_policies: 2",
+        "num_policies: 2, num_workers: 0, lambda: 0.9, evaluation_config: {model_config: {fcnet_hiddens: [8]}}",
+    )
     path = _write(tmp_path, text)
     ((name, spec),) = load_experiments(path).items()
     exp = prepare(name, spec, path)
@@ -314,7 +426,10 @@ def test_old_style_aliases_and_nested_model_config_are_accepted(tmp_path):
 def test_seed_samples_are_distinct_seeds_and_a_seed_search_conflicts(tmp_path, capsys):
     from rllib_depo.tools.tuned_examples import seeded_trials
 
-    assert seeded_trials({"lr": 1.0}, 7, 3, "x") == ({"lr": 1.0, "seed": {"grid_search": [7, 8, 9]}}, 1)
+    assert seeded_trials({"lr": 1.0}, 7, 3, "x") == (
+        {"lr": 1.0, "seed": {"grid_search": [7, 8, 9]}},
+        1,
+    )
     assert seeded_trials({}, None, 3, "x") == ({}, 3)
     text = GOOD.replace("num_policies: 2", "num_policies: 2, seed: {grid_search: [0, 1]}")
     assert main(["train", "file", _write(tmp_path, text), "--num-samples", "2"]) == EXIT_USAGE
@@ -334,9 +449,21 @@ def test_unfinished_trials_are_those_that_met_no_stop_criterion():
     from rllib_depo.tools.runner import unfinished
 
     grid = [
-        R(error=None, metrics={"training_iteration": 4, "env_runners": {"episode_return_mean": 1.0}}, path="/a/done"),
-        R(error=None, metrics={"training_iteration": 2, "env_runners": {"episode_return_mean": 900.0}}, path="/a/solved"),
-        R(error=None, metrics={"training_iteration": 2, "env_runners": {"episode_return_mean": 1.0}}, path="/a/stopped"),
+        R(
+            error=None,
+            metrics={"training_iteration": 4, "env_runners": {"episode_return_mean": 1.0}},
+            path="/a/done",
+        ),
+        R(
+            error=None,
+            metrics={"training_iteration": 2, "env_runners": {"episode_return_mean": 900.0}},
+            path="/a/solved",
+        ),
+        R(
+            error=None,
+            metrics={"training_iteration": 2, "env_runners": {"episode_return_mean": 1.0}},
+            path="/a/stopped",
+        ),
         R(error=RuntimeError("x"), metrics={"training_iteration": 1}, path="/a/failed"),
     ]
     stop = {"training_iteration": 4, "env_runners/episode_return_mean": 500}
@@ -351,7 +478,11 @@ def test_progress_line_best_member_skips_members_without_episodes(capsys):
 
     def line(member_returns):
         runners = {f"member_{k}/episode_return_mean": v for k, v in enumerate(member_returns)}
-        result = {"training_iteration": 3, "num_env_steps_sampled_lifetime": 600, "env_runners": runners}
+        result = {
+            "training_iteration": 3,
+            "num_env_steps_sampled_lifetime": 600,
+            "env_runners": runners,
+        }
         ProgressPrinter().on_trial_result(3, [], SimpleNamespace(trial_id="t"), result)
         return capsys.readouterr().out
 
@@ -403,7 +534,7 @@ def test_every_option_is_documented_in_help():
     from rllib_depo.tools.cli import build_parser
 
     (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
-    assert set(sub.choices) == {"train", "evaluate", "plot", "keys"}
+    assert set(sub.choices) == {"train", "evaluate", "plot", "export", "keys"}
     for name, parser in sub.choices.items():
         for action in parser._actions:
             if not isinstance(action, argparse._HelpAction):
@@ -416,7 +547,9 @@ def test_every_option_is_documented_in_help():
 
 
 def test_train_says_what_a_file_needs_against_what_ray_gets_before_starting(capsys):
-    path = os.path.join(TUNED, "hopper-depo.yaml")  # 10 env runners, an evaluation runner, the driver
+    path = os.path.join(
+        TUNED, "hopper-depo.yaml"
+    )  # 10 env runners, an evaluation runner, the driver
     assert main(["train", "file", path, "--num-cpus", "2"]) == EXIT_USAGE
     err = capsys.readouterr().err
     assert "needs 12 CPU per trial" in err and "10 env runner(s)" in err and "has 2 CPU" in err, err
@@ -435,7 +568,9 @@ def test_rllib_is_a_second_name_for_the_command(capsys):
 
     script = shutil.which("rllib")
     if script:  # installed with the package (pip install .)
-        p = subprocess.run([script, "keys", "IPPO"], capture_output=True, text=True, timeout=300, env=child_env())
+        p = subprocess.run(
+            [script, "keys", "IPPO"], capture_output=True, text=True, timeout=300, env=child_env()
+        )
         assert p.returncode == 0 and "num_policies: 5" in p.stdout, p.stderr[-2000:]
 
 
@@ -458,7 +593,16 @@ exp:
 
 @pytest.mark.slow
 def test_a_failing_trial_exits_with_status_1(tmp_path):
-    code, out, err = run_cli("train", "file", _write(tmp_path, FAILING), "--storage-path", str(tmp_path / "r"), "--num-cpus", "1", timeout=300)
+    code, out, err = run_cli(
+        "train",
+        "file",
+        _write(tmp_path, FAILING),
+        "--storage-path",
+        str(tmp_path / "r"),
+        "--num-cpus",
+        "1",
+        timeout=300,
+    )
     assert code == 1, (out[-2000:], err[-2000:])
     assert "ERROR" in out and "the env failed on purpose" in out + err
 
@@ -470,8 +614,19 @@ def test_ctrl_c_stops_the_run_and_exits_with_status_130(tmp_path):
 
     from conftest import spawn
 
-    args = ["train", "file", SMALL, "--storage-path", str(tmp_path), "--num-cpus", "1", "--stop", '{"training_iteration": 200}',
-            "--config", '{"evaluation_interval": null}']
+    args = [
+        "train",
+        "file",
+        SMALL,
+        "--storage-path",
+        str(tmp_path),
+        "--num-cpus",
+        "1",
+        "--stop",
+        '{"training_iteration": 200}',
+        "--config",
+        '{"evaluation_interval": null}',
+    ]
     proc = spawn([sys.executable, "-m", "rllib_depo", *args])
     lines = []
     try:

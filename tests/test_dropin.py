@@ -52,7 +52,9 @@ def test_tuner_grid_search_over_the_ensemble_size(ray_session, tmp_path):
     tuner = tune.Tuner(
         DEPO,
         param_space=config,
-        run_config=tune.RunConfig(storage_path=str(tmp_path), stop={"training_iteration": 1}, verbose=0),
+        run_config=tune.RunConfig(
+            storage_path=str(tmp_path), stop={"training_iteration": 1}, verbose=0
+        ),
     )
     grid = tuner.fit()
     assert not grid.errors, grid.errors
@@ -64,9 +66,13 @@ def test_tuner_grid_search_over_the_ensemble_size(ray_session, tmp_path):
 
 
 def test_dict_config_takes_model_config_and_refuses_typos_and_the_old_model_key():
-    config = DEPOConfig().update_from_dict({"model_config": {"fcnet_hiddens": [8, 8]}, "lambda": 0.9})
+    config = DEPOConfig().update_from_dict(
+        {"model_config": {"fcnet_hiddens": [8, 8]}, "lambda": 0.9}
+    )
     assert config.model_config["fcnet_hiddens"] == [8, 8] and config.lambda_ == 0.9
-    with pytest.raises(ValueError, match="unknown config key 'num_polices'. Did you mean 'num_policies'"):
+    with pytest.raises(
+        ValueError, match="unknown config key 'num_polices'. Did you mean 'num_policies'"
+    ):
         DEPOConfig().update_from_dict({"num_polices": 3})
     with pytest.raises(ValueError, match="`model` configures the old API stack"):
         IPPOConfig().update_from_dict({"model": {"fcnet_hiddens": [8]}})
@@ -76,7 +82,13 @@ def test_dict_config_takes_model_config_and_refuses_typos_and_the_old_model_key(
 def test_tune_run_with_a_plain_dict_config(ray_session, tmp_path):
     analysis = tune.run(
         DEPO,
-        config={"env": "Pendulum-v1", "num_policies": 2, "num_env_runners": 0, "model_config": MODEL, **TINY},
+        config={
+            "env": "Pendulum-v1",
+            "num_policies": 2,
+            "num_env_runners": 0,
+            "model_config": MODEL,
+            **TINY,
+        },
         stop={"training_iteration": 1},
         storage_path=str(tmp_path),
         verbose=0,
@@ -121,7 +133,11 @@ def test_dict_observations_train_through_rllibs_flatten_connector(ray_session):
     raw = tiny(env=DictObsPendulum)
     with pytest.raises(ValueError, match="FlattenObservations"):
         raw.build_algo()
-    algo = tiny(env=DictObsPendulum).env_runners(env_to_module_connector=flatten_connector).build_algo()
+    algo = (
+        tiny(env=DictObsPendulum)
+        .env_runners(env_to_module_connector=flatten_connector)
+        .build_algo()
+    )
     try:
         result = algo.train()
         assert result["env_runners"]["num_env_steps_sampled"] >= 200
@@ -132,7 +148,9 @@ def test_dict_observations_train_through_rllibs_flatten_connector(ray_session):
 def test_multi_agent_env_is_refused_with_what_to_do():
     from ray.rllib.examples.envs.classes.multi_agent import MultiAgentPendulum
 
-    with pytest.raises(ValueError, match="multi-agent env: DEPO trains an ensemble .* Use RLlib's PPO"):
+    with pytest.raises(
+        ValueError, match="multi-agent env: DEPO trains an ensemble .* Use RLlib's PPO"
+    ):
         tiny(env=MultiAgentPendulum).build_algo()
 
 

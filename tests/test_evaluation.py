@@ -12,10 +12,18 @@ K = 3
 
 def test_default_scores_members_and_ensemble_and_the_deployed_aggregation_last():
     assert DEPOConfig().evaluated_policies() == (True, ["ensemble"])
-    assert DEPOConfig().training(aggregation="median").evaluated_policies() == (True, ["ensemble", "median"])
-    everything = DEPOConfig().evaluation(evaluation_policies=["voting", "members", "elite", "median", "ensemble"])
+    assert DEPOConfig().training(aggregation="median").evaluated_policies() == (
+        True,
+        ["ensemble", "median"],
+    )
+    everything = DEPOConfig().evaluation(
+        evaluation_policies=["voting", "members", "elite", "median", "ensemble"]
+    )
     assert everything.evaluated_policies() == (True, ["median", "elite", "voting", "ensemble"])
-    assert DEPOConfig().evaluation(evaluation_policies="ensemble").evaluated_policies() == (False, ["ensemble"])
+    assert DEPOConfig().evaluation(evaluation_policies="ensemble").evaluated_policies() == (
+        False,
+        ["ensemble"],
+    )
 
 
 @pytest.mark.parametrize(
@@ -27,7 +35,12 @@ def test_default_scores_members_and_ensemble_and_the_deployed_aggregation_last()
     ],
 )
 def test_evaluation_policies_are_checked(policies, aggregation, match):
-    config = DEPOConfig().environment(ENV).training(aggregation=aggregation).evaluation(evaluation_policies=policies)
+    config = (
+        DEPOConfig()
+        .environment(ENV)
+        .training(aggregation=aggregation)
+        .evaluation(evaluation_policies=policies)
+    )
     with pytest.raises(ValueError, match=match):
         config.validate()
 
@@ -37,11 +50,16 @@ def test_evaluation_policies_are_checked(policies, aggregation, match):
     [
         (["ensemble"], {"ensemble"}),
         (None, {"ensemble"} | {f"member_{k}" for k in range(K)}),
-        (["members", "ensemble", "voting"], {"ensemble", "voting"} | {f"member_{k}" for k in range(K)}),
+        (
+            ["members", "ensemble", "voting"],
+            {"ensemble", "voting"} | {f"member_{k}" for k in range(K)},
+        ),
     ],
 )
 def test_evaluation_scores_exactly_the_chosen_policies(ray_session, policies, scored):
-    config = small_depo_config(env=ENV, k=K, batch=300).evaluation(evaluation_interval=1, evaluation_duration=1)
+    config = small_depo_config(env=ENV, k=K, batch=300).evaluation(
+        evaluation_interval=1, evaluation_duration=1
+    )
     if policies is not None:
         config.evaluation(evaluation_policies=policies)
     algo = config.build_algo()

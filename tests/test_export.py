@@ -28,7 +28,9 @@ class Recording(gym.Wrapper):
         return obs, info
 
     def step(self, action):
-        RECORD.append((np.asarray(self._last, dtype=np.float32), np.asarray(action, dtype=np.float32)))
+        RECORD.append(
+            (np.asarray(self._last, dtype=np.float32), np.asarray(action, dtype=np.float32))
+        )
         obs, *rest = self.env.step(action)
         self._last = obs
         return (obs, *rest)
@@ -42,7 +44,9 @@ def _config(**training):
         DEPOConfig()
         .environment(ENV)
         .env_runners(num_env_runners=0, observation_filter="MeanStdFilter")
-        .training(num_policies=3, train_batch_size=300, minibatch_size=150, num_epochs=2, **training)
+        .training(
+            num_policies=3, train_batch_size=300, minibatch_size=150, num_epochs=2, **training
+        )
         .rl_module(model_config={"fcnet_hiddens": [16, 16]})
         .debugging(seed=0)
     )

@@ -86,7 +86,9 @@ def test_two_iterations_report_every_metric(ray_session, num_env_runners):
         # Next iteration: RLlib's evaluation metrics hold the configured
         # aggregation's episodes only, not a mix of all members and modes.
         later = algo.train()["evaluation"]["env_runners"]
-        assert later[EPISODE_RETURN_MEAN] == pytest.approx(evaluated["evaluation"][ENSEMBLE_EVAL][EPISODE_RETURN_MEAN])
+        assert later[EPISODE_RETURN_MEAN] == pytest.approx(
+            evaluated["evaluation"][ENSEMBLE_EVAL][EPISODE_RETURN_MEAN]
+        )
         # algo.evaluate() on demand, and the training routing is restored afterwards.
         ev = algo.evaluate()
         assert finite(ev[ENSEMBLE_EVAL][EPISODE_RETURN_MEAN])
@@ -112,7 +114,9 @@ def assert_states_equal(a, b):
             np.testing.assert_array_equal(x, y)
         else:
             assert x.tolist() == y.tolist()
-    np.testing.assert_array_equal(a[KL_COEFFS_STATE_KEY][DEFAULT_MODULE_ID], b[KL_COEFFS_STATE_KEY][DEFAULT_MODULE_ID])
+    np.testing.assert_array_equal(
+        a[KL_COEFFS_STATE_KEY][DEFAULT_MODULE_ID], b[KL_COEFFS_STATE_KEY][DEFAULT_MODULE_ID]
+    )
 
 
 def _flatten(obj):
@@ -156,14 +160,20 @@ def test_tune_knows_depo_by_name_and_by_class(ray_session, tmp_path):
 
     config = hopper_config(0, train_batch_size=300, minibatch_size=300, num_epochs=1)
     analysis = tune.run(
-        "DEPO", config=config.to_dict(), stop={"training_iteration": 1}, storage_path=str(tmp_path), verbose=0
+        "DEPO",
+        config=config.to_dict(),
+        stop={"training_iteration": 1},
+        storage_path=str(tmp_path),
+        verbose=0,
     )
     assert analysis.trials[0].status == "TERMINATED"
     assert finite(analysis.trials[0].last_result["env_runners"][EPISODE_RETURN_MEAN])
     results = tune.Tuner(
         DEPO,
         param_space=config,
-        run_config=tune.RunConfig(stop={"training_iteration": 1}, storage_path=str(tmp_path), verbose=0),
+        run_config=tune.RunConfig(
+            stop={"training_iteration": 1}, storage_path=str(tmp_path), verbose=0
+        ),
     ).fit()
     assert results.num_errors == 0
 
@@ -171,11 +181,17 @@ def test_tune_knows_depo_by_name_and_by_class(ray_session, tmp_path):
 def _fixed_batch(config):
     """A connector-made shared batch D and a second shard D' with other advantages but
     the same rows, masks and member counts (so mean over D u D' = average of the two)."""
-    learner = config.copy(copy_frozen=False).learners(num_learners=0).build_learner(env=gym.make("Hopper-v5"))
+    learner = (
+        config.copy(copy_frozen=False)
+        .learners(num_learners=0)
+        .build_learner(env=gym.make("Hopper-v5"))
+    )
     runner = SingleAgentEnvRunner(config=config)
     runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
     episodes = runner.sample(num_timesteps=config.train_batch_size)
-    cols = learner._learner_connector(rl_module=learner.module, episodes=episodes, batch={}, shared_data={})
+    cols = learner._learner_connector(
+        rl_module=learner.module, episodes=episodes, batch={}, shared_data={}
+    )
     d1 = {k: convert_to_numpy(v) for k, v in cols[DEFAULT_MODULE_ID].items()}
     d2 = copy.deepcopy(d1)
     d2["advantages"] = -0.5 * d1["advantages"][::-1].copy()
@@ -196,16 +212,30 @@ def test_two_learners_average_gradients_before_fusion_and_stay_identical(ray_ses
     local, d1, d2 = _fixed_batch(config)
     n = len(d1["advantages"])
     union = {k: np.concatenate([d1[k], d2[k]]) for k in d1}
-    group = config.copy(copy_frozen=False).learners(num_learners=2).build_learner_group(env=gym.make("Hopper-v5"))
+    group = (
+        config.copy(copy_frozen=False)
+        .learners(num_learners=2)
+        .build_learner_group(env=gym.make("Hopper-v5"))
+    )
     try:
         group.set_state({"learner": local.get_state()})
         # One learner on D u D' versus two learners on D and D' (one minibatch each).
-        local.update(batch=_mab(union), num_epochs=1, minibatch_size=2 * n, shuffle_batch_per_epoch=False)
-        group.update(batches=[_mab(d1), _mab(d2)], num_epochs=1, minibatch_size=n, shuffle_batch_per_epoch=False)
+        local.update(
+            batch=_mab(union), num_epochs=1, minibatch_size=2 * n, shuffle_batch_per_epoch=False
+        )
+        group.update(
+            batches=[_mab(d1), _mab(d2)],
+            num_epochs=1,
+            minibatch_size=n,
+            shuffle_batch_per_epoch=False,
+        )
         remote = [
             r.get()
             for r in group.foreach_learner(
-                lambda l: (convert_to_numpy(l.module[DEFAULT_MODULE_ID].unwrapped().get_state()), convert_to_numpy(l._get_optimizer_state()))
+                lambda l: (
+                    convert_to_numpy(l.module[DEFAULT_MODULE_ID].unwrapped().get_state()),
+                    convert_to_numpy(l._get_optimizer_state()),
+                )
             )
         ]
     finally:
@@ -235,7 +265,8 @@ def test_elite_and_median_come_from_member_returns_everywhere(ray_session):
         learner_module = algo.learner_group._learner.module[DEFAULT_MODULE_ID].unwrapped()
         assert (learner_module.elite_member.item(), learner_module.median_member.item()) == (2, 0)
         remote = algo.env_runner_group.foreach_env_runner(
-            lambda r: (int(r.module.elite_member), int(r.module.median_member)), local_env_runner=False
+            lambda r: (int(r.module.elite_member), int(r.module.median_member)),
+            local_env_runner=False,
         )
         assert remote == [(2, 0)]
         with pytest.raises(ValueError, match="need 3 member returns"):
@@ -284,7 +315,18 @@ def test_ppo_baseline_uses_the_same_networks_and_settings(ray_session):
 
     depo = hopper_config(0, lr=3e-4, lambda_=0.95)
     ppo = ppo_config_like(depo)
-    for name in ("lr", "lambda_", "gamma", "train_batch_size", "minibatch_size", "num_epochs", "kl_coeff", "grad_clip", "vf_clip_param", "clip_param"):
+    for name in (
+        "lr",
+        "lambda_",
+        "gamma",
+        "train_batch_size",
+        "minibatch_size",
+        "num_epochs",
+        "kl_coeff",
+        "grad_clip",
+        "vf_clip_param",
+        "clip_param",
+    ):
         assert getattr(ppo, name) == getattr(depo, name), name
     assert ppo.model_config["fcnet_hiddens"] == [64, 64] and ppo.model_config["free_log_std"]
     assert ppo.num_envs_per_env_runner == depo.num_envs_per_env_runner

@@ -22,7 +22,9 @@ def _modules():
         for f in files:
             if f.endswith(".py"):
                 rel = os.path.relpath(os.path.join(folder, f), ROOT)[:-3].replace(os.sep, ".")
-                out[rel[: -len(".__init__")] if rel.endswith(".__init__") else rel] = os.path.join(folder, f)
+                out[rel[: -len(".__init__")] if rel.endswith(".__init__") else rel] = os.path.join(
+                    folder, f
+                )
     return out
 
 
@@ -55,7 +57,7 @@ def test_no_import_circles():
         stack.append(m)
         for n in sorted(graph[m] - skip):
             if state.get(n) == "open":
-                raise AssertionError("import circle: " + " -> ".join(stack[stack.index(n):] + [n]))
+                raise AssertionError("import circle: " + " -> ".join(stack[stack.index(n) :] + [n]))
             if n not in state:
                 visit(n)
         stack.pop()
@@ -89,5 +91,7 @@ def test_plotting_imports_without_ray_or_torch():
         "print(p.plot_results.__name__)\n"
     )
     env = dict(os.environ, PYTHONPATH=ROOT)
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120
+    )
     assert proc.returncode == 0 and "plot_results" in proc.stdout, proc.stderr[-3000:]

@@ -43,7 +43,10 @@ def connector_batch(learner, episodes):
     out = learner._learner_connector(
         rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
     )
-    return {k: (v.detach().cpu().numpy() if torch.is_tensor(v) else np.asarray(v)) for k, v in out[DEFAULT_MODULE_ID].items()}
+    return {
+        k: (v.detach().cpu().numpy() if torch.is_tensor(v) else np.asarray(v))
+        for k, v in out[DEFAULT_MODULE_ID].items()
+    }
 
 
 def member_of(ep):
@@ -63,7 +66,9 @@ def test_every_member_samples_its_share_and_logs_its_own_logprob(setup):
         actions = np.asarray(ep.get_actions())
         logp = np.asarray(ep.get_extra_model_outputs(Columns.ACTION_LOGP))
         mean = numpy_member_forward(module.actor, m, obs)
-        ref = numpy_gaussian_logp(actions, mean, module.log_std[m].detach().numpy().astype(np.float64))
+        ref = numpy_gaussian_logp(
+            actions, mean, module.log_std[m].detach().numpy().astype(np.float64)
+        )
         np.testing.assert_allclose(logp, ref, rtol=1e-4, atol=1e-4)
     # n = N/K each, less one step per reset of that member's env copies.
     n_eps = np.bincount([member_of(ep) for ep in episodes], minlength=3)
@@ -92,12 +97,22 @@ def test_task_advantages_are_gae_with_the_behaviour_critic(setup):
         advs.append(adv)
     assert terminated_seen
     valid = batch[Columns.LOSS_MASK].astype(bool)
-    np.testing.assert_allclose(batch[Postprocessing.ADVANTAGES][valid], np.concatenate(advs), rtol=2e-4, atol=2e-4)
+    np.testing.assert_allclose(
+        batch[Postprocessing.ADVANTAGES][valid], np.concatenate(advs), rtol=2e-4, atol=2e-4
+    )
     behaviour_v = np.concatenate(
-        [numpy_member_forward(module.critic, member_of(ep), np.asarray(ep.get_observations(slice(0, len(ep)))))[:, 0] for ep in episodes]
+        [
+            numpy_member_forward(
+                module.critic, member_of(ep), np.asarray(ep.get_observations(slice(0, len(ep))))
+            )[:, 0]
+            for ep in episodes
+        ]
     )
     np.testing.assert_allclose(
-        batch[Postprocessing.VALUE_TARGETS][valid], np.concatenate(advs) + behaviour_v, rtol=2e-4, atol=2e-4
+        batch[Postprocessing.VALUE_TARGETS][valid],
+        np.concatenate(advs) + behaviour_v,
+        rtol=2e-4,
+        atol=2e-4,
     )
 
 
@@ -125,7 +140,9 @@ def test_one_update_moves_every_member_and_targets_by_tau():
         for k in range(3):
             assert not torch.equal(p[k], before[name][k]), (name, k)
     # Eq. 21 once per update() call, after the SGD epochs.
-    for (name, t), (_, a) in zip(module.target_actor.named_parameters(), module.actor.named_parameters()):
+    for (name, t), (_, a) in zip(
+        module.target_actor.named_parameters(), module.actor.named_parameters()
+    ):
         ref = (1 - tau) * before["target_actor." + name] + tau * a.detach()
         torch.testing.assert_close(t.detach(), ref, rtol=1e-6, atol=1e-7)
     # PPO's adaptive-KL rule, per member.
@@ -153,14 +170,18 @@ def test_critic_k_learns_only_from_the_rows_member_k_collected(setup):
 
     def critic_grads(b):
         fwd = module.forward_train(b)
-        loss = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=b, fwd_out=fwd)
+        loss = learner.compute_loss_for_module(
+            module_id=DEFAULT_MODULE_ID, config=config, batch=b, fwd_out=fwd
+        )
         learner._depo_minibatch.clear()
         return torch.autograd.grad(loss, list(module.critic.parameters()))
 
     ref = critic_grads(batch)
     moved = dict(batch)
     others = batch[MEMBER_INDEX_COLUMN] != 0
-    moved[Postprocessing.VALUE_TARGETS] = torch.where(others, batch[Postprocessing.VALUE_TARGETS] + 5.0, batch[Postprocessing.VALUE_TARGETS])
+    moved[Postprocessing.VALUE_TARGETS] = torch.where(
+        others, batch[Postprocessing.VALUE_TARGETS] + 5.0, batch[Postprocessing.VALUE_TARGETS]
+    )
     new = critic_grads(moved)
     for g0, g1 in zip(ref, new):
         torch.testing.assert_close(g0[0], g1[0])  # member 0 sees only its own rows
@@ -180,10 +201,22 @@ def test_actor_gradient_is_the_eq20_fusion_of_task_and_diversity_gradients(setup
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
     actor = list(module.actor.parameters()) + [module.log_std]
     fwd = module.forward_train(batch)
-    task = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    task = learner.compute_loss_for_module(
+        module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd
+    )
     div = learner._depo_minibatch[DEFAULT_MODULE_ID].div_loss
-    g_t = torch.cat([g.reshape(3, -1) for g in torch.autograd.grad(task, actor, retain_graph=True)], 1).double().numpy()
-    g_d = torch.cat([g.reshape(3, -1) for g in torch.autograd.grad(div, actor, retain_graph=True)], 1).double().numpy()
+    g_t = (
+        torch.cat(
+            [g.reshape(3, -1) for g in torch.autograd.grad(task, actor, retain_graph=True)], 1
+        )
+        .double()
+        .numpy()
+    )
+    g_d = (
+        torch.cat([g.reshape(3, -1) for g in torch.autograd.grad(div, actor, retain_graph=True)], 1)
+        .double()
+        .numpy()
+    )
     grads = learner.postprocess_gradients(learner.compute_gradients({DEFAULT_MODULE_ID: task}))
     fused = torch.cat([grads[p].reshape(3, -1) for p in actor], 1).double().numpy()
     for k in range(3):
@@ -198,7 +231,9 @@ def test_identical_members_stay_identical_through_updates():
     """Same weights + same shared batch => same updates: no member reads another's
     gradient memory (a strided gradient once made fused Adam do exactly that)."""
     # Critics on the shared batch too, so that per-member clipping sees equal norms.
-    cfg, learner, runner, _ = build(k=3, batch=300, use_diversity=False, critic_on_shared_batch=True)
+    cfg, learner, runner, _ = build(
+        k=3, batch=300, use_diversity=False, critic_on_shared_batch=True
+    )
     module = module_of(learner)
     with torch.no_grad():
         for p in module.parameters():

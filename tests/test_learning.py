@@ -28,7 +28,14 @@ def test_depo_ensemble_learns_inverted_pendulum(ray_session):
         DEPOConfig()
         .environment("InvertedPendulum-v5")
         .env_runners(num_env_runners=0)
-        .training(num_policies=5, train_batch_size=2000, minibatch_size=128, num_epochs=10, lr=3e-4, lambda_=0.95)
+        .training(
+            num_policies=5,
+            train_batch_size=2000,
+            minibatch_size=128,
+            num_epochs=10,
+            lr=3e-4,
+            lambda_=0.95,
+        )
         .rl_module(model_config={"fcnet_hiddens": [64, 64]})
         .evaluation(evaluation_duration=5, evaluation_num_env_runners=0)
         .debugging(seed=0)
@@ -50,7 +57,9 @@ def test_depo_ensemble_learns_inverted_pendulum(ray_session):
         # Sign-flip the trained members' action means on the evaluation env
         # runners (weights are not re-sent: the learner's version did not change).
         def flip(env_runner):
-            last = [m for m in unwrap_module(env_runner.module).actor.net if hasattr(m, "weight")][-1]
+            last = [m for m in unwrap_module(env_runner.module).actor.net if hasattr(m, "weight")][
+                -1
+            ]
             with torch.no_grad():
                 last.weight.neg_()
                 last.bias.neg_()

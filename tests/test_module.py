@@ -39,7 +39,9 @@ def test_shapes_and_honoured_model_config():
     assert train[MEANS].shape == (3, 6, 2)
     assert train[LOG_STD].shape == (3, 2)
     assert train[DVN_VALUES].shape == (3, 6)
-    assert m.compute_values({Columns.OBS: obs, MEMBER_INDEX_COLUMN: out[MEMBER_INDEX_COLUMN]}).shape == (6,)
+    assert m.compute_values(
+        {Columns.OBS: obs, MEMBER_INDEX_COLUMN: out[MEMBER_INDEX_COLUMN]}
+    ).shape == (6,)
     # fcnet_hiddens [16, 8] and tanh, as configured.
     shapes = [tuple(p.shape) for n, p in m.actor.named_parameters() if n.endswith("weight")]
     assert shapes == [(3, 4, 16), (3, 16, 8), (3, 8, 2)]
@@ -74,7 +76,9 @@ def test_ensemble_inference_is_the_eq6_average_and_member_mode_acts_alone():
     m.set_policy_mode(2)
     for fwd in (m.forward_inference, m.forward_exploration):
         out = fwd({Columns.OBS: obs})
-        np.testing.assert_allclose(out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2], refs[2], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(
+            out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2], refs[2], rtol=1e-5, atol=1e-6
+        )
         assert set(out[MEMBER_INDEX_COLUMN].tolist()) == {2}
 
 
@@ -86,7 +90,9 @@ def test_sampled_ensemble_action_distribution_matches_averaged_member_samples():
     mean, log_std = dist_in.chunk(2, -1)
     ens = (mean + torch.exp(log_std) * torch.randn_like(mean)).numpy()
     # Reference: draw from each member, then average (Eq. 6).
-    means = np.stack([numpy_member_forward(m.actor, k, obs[:1].numpy(), "tanh")[0] for k in range(3)])
+    means = np.stack(
+        [numpy_member_forward(m.actor, k, obs[:1].numpy(), "tanh")[0] for k in range(3)]
+    )
     std = np.exp(m.log_std.detach().numpy())
     rng = np.random.default_rng(0)
     ref = (means[None] + std[None] * rng.normal(size=(20000, 3, 2))).mean(1)
@@ -140,7 +146,9 @@ def test_inference_only_module_drops_learner_parts():
 
 def test_unsupported_spaces_and_modes_are_rejected_with_a_reason():
     with pytest.raises(ValueError, match="continuous"):
-        DEPOTorchRLModule(observation_space=OBS, action_space=gym.spaces.Discrete(3), model_config={})
+        DEPOTorchRLModule(
+            observation_space=OBS, action_space=gym.spaces.Discrete(3), model_config={}
+        )
     with pytest.raises(ValueError, match="flat 1-D Box observation"):
         DEPOTorchRLModule(
             observation_space=gym.spaces.Box(0, 1, (3, 3)), action_space=ACT, model_config={}
@@ -167,20 +175,29 @@ def test_voting_acts_with_the_member_whose_critic_is_highest():
     for best, values in ((1, [0.0, 5.0, 2.0]), (2, [0.0, -1.0, 0.5]), (0, [3.0, 1.0, 2.0])):
         _set_constant_critics(m, values)
         out = m.forward_inference({Columns.OBS: obs})
-        np.testing.assert_allclose(out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2], refs[best], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(
+            out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2], refs[best], rtol=1e-5, atol=1e-6
+        )
         assert set(out[MEMBER_INDEX_COLUMN].tolist()) == {best}
     # State-dependent values: each row picks the member whose critic is highest there.
     torch.manual_seed(3)
     m2 = make_module(k=3)
     obs = obs_batch(64)
-    values = np.stack([numpy_member_forward(m2.critic, k, obs.numpy(), "tanh")[:, 0] for k in range(3)])
+    values = np.stack(
+        [numpy_member_forward(m2.critic, k, obs.numpy(), "tanh")[:, 0] for k in range(3)]
+    )
     best = values.argmax(0)
     assert len(set(best.tolist())) > 1
     m2.set_policy_mode("voting")
     out = m2.forward_inference({Columns.OBS: obs})
     assert out[MEMBER_INDEX_COLUMN].tolist() == best.tolist()
     means = np.stack([numpy_member_forward(m2.actor, k, obs.numpy(), "tanh") for k in range(3)])
-    np.testing.assert_allclose(out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2], means[best, np.arange(64)], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        out[Columns.ACTION_DIST_INPUTS].numpy()[:, :2],
+        means[best, np.arange(64)],
+        rtol=1e-5,
+        atol=1e-6,
+    )
 
 
 def test_elite_and_median_act_with_the_selected_members_and_average_before():

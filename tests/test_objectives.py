@@ -207,8 +207,9 @@ def test_clip_gradients_wrt_ratio():
     mid = rng.uniform(0.9, 1.1, 50)
     hi = rng.uniform(1.3, 50.0, 50)
     ratio_np = np.concatenate([lo, mid, hi] * 2)
-    adv_np = np.concatenate([np.abs(rng.standard_normal(150)) + 0.1,
-                             -np.abs(rng.standard_normal(150)) - 0.1])
+    adv_np = np.concatenate(
+        [np.abs(rng.standard_normal(150)) + 0.1, -np.abs(rng.standard_normal(150)) - 0.1]
+    )
 
     def grads(fn):
         r = _t(ratio_np).requires_grad_(True)
@@ -248,11 +249,15 @@ def test_diversity_reward_matches_numpy(K, B, A):
     targets = rng.uniform(-1, 1, (K, B, A))
     got = obj.diversity_reward(_t(means), _t(targets))
     assert got.shape == (K, B)
-    np.testing.assert_allclose(got.numpy(), ref_diversity_reward(means, targets), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        got.numpy(), ref_diversity_reward(means, targets), rtol=1e-10, atol=1e-12
+    )
     # float32 input works and agrees at float32 precision.
     got32 = obj.diversity_reward(_t(means, torch.float32), _t(targets, torch.float32))
     assert got32.dtype == torch.float32
-    np.testing.assert_allclose(got32.numpy(), ref_diversity_reward(means, targets), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        got32.numpy(), ref_diversity_reward(means, targets), rtol=1e-5, atol=1e-6
+    )
 
 
 def test_diversity_reward_hand_example():
@@ -294,7 +299,12 @@ def test_diversity_reward_gradient_matches_analytic_and_is_finite_at_zero_distan
 
 @pytest.mark.parametrize(
     "shape_m,shape_t",
-    [((2, 3, 4), (2, 3, 5)), ((2, 3, 4), (3, 3, 4)), ((3, 4), (3, 4)), ((1, 2, 3, 4), (1, 2, 3, 4))],
+    [
+        ((2, 3, 4), (2, 3, 5)),
+        ((2, 3, 4), (3, 3, 4)),
+        ((3, 4), (3, 4)),
+        ((1, 2, 3, 4), (1, 2, 3, 4)),
+    ],
 )
 def test_diversity_reward_shape_error(shape_m, shape_t):
     with pytest.raises(ValueError):
@@ -344,7 +354,9 @@ def test_fuse_gradients_nonnegative_with_both_and_norm_bounds():
     # Nearly opposite and nearly aligned pairs too.
     g_d[:50] = -g_t[:50] + 1e-3 * rng.standard_normal((50, P))
     g_d[50:100] = g_t[50:100] + 1e-3 * rng.standard_normal((50, P))
-    g_d[100:150] = -g_t[100:150] * rng.uniform(0.1, 10, (50, 1)) + 0.5 * rng.standard_normal((50, P))
+    g_d[100:150] = -g_t[100:150] * rng.uniform(0.1, 10, (50, 1)) + 0.5 * rng.standard_normal(
+        (50, P)
+    )
     fused = obj.fuse_gradients(_t(g_t), _t(g_d)).numpy()
     assert np.isfinite(fused).all()
     d = ref_bisector(g_t, g_d)
@@ -368,7 +380,9 @@ def test_fuse_gradients_identical_and_parallel_inputs():
     # g_d = c g_t, c > 0: g = (1 + min(c, 1)) / 2 * g_t.
     c = np.array([0.1, 0.5, 1.0, 2.0, 10.0, 1e-3])[:, None]
     got = obj.fuse_gradients(_t(g_t), _t(c * g_t))
-    np.testing.assert_allclose(got.numpy(), (1 + np.minimum(c, 1.0)) / 2 * g_t, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(
+        got.numpy(), (1 + np.minimum(c, 1.0)) / 2 * g_t, rtol=1e-12, atol=1e-14
+    )
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
@@ -377,12 +391,12 @@ def test_fuse_gradients_degenerate_cases_return_task_gradient(dtype):
     P = 8
     g_t = rng.standard_normal((6, P))
     g_d = rng.standard_normal((6, P))
-    g_d[0] = 0.0                 # no diversity gradient
-    g_t[1] = 0.0                 # no task gradient
-    g_t[2] = 0.0                 # both zero
+    g_d[0] = 0.0  # no diversity gradient
+    g_t[1] = 0.0  # no task gradient
+    g_t[2] = 0.0  # both zero
     g_d[2] = 0.0
-    g_d[3] = -g_t[3]             # exactly opposite
-    g_d[4] = -3.0 * g_t[4]       # opposite, different length
+    g_d[3] = -g_t[3]  # exactly opposite
+    g_d[4] = -3.0 * g_t[4]  # opposite, different length
     # row 5 stays a regular pair
     tt, td = _t(g_t, dtype), _t(g_d, dtype)
     if dtype == torch.float32:
@@ -392,7 +406,9 @@ def test_fuse_gradients_degenerate_cases_return_task_gradient(dtype):
     for r in range(5):
         assert torch.equal(got[r], tt[r]), r
     tol = 1e-5 if dtype == torch.float32 else 1e-10
-    np.testing.assert_allclose(got[5].numpy(), ref_fuse_row(list(g_t[5]), list(g_d[5])), rtol=tol, atol=tol)
+    np.testing.assert_allclose(
+        got[5].numpy(), ref_fuse_row(list(g_t[5]), list(g_d[5])), rtol=tol, atol=tol
+    )
 
 
 def test_fuse_gradients_degenerate_single_vectors():
@@ -422,8 +438,12 @@ def test_fuse_gradients_rows_are_independent():
         mask = np.ones((2, 3), dtype=bool)
         mask[1, 2] = False
         assert torch.equal(got[torch.as_tensor(mask)], base[torch.as_tensor(mask)]), change
-        np.testing.assert_allclose(got[1, 2].numpy(), ref_fuse_row(list(g_t2[1, 2]), list(g_d2[1, 2])),
-                                   rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            got[1, 2].numpy(),
+            ref_fuse_row(list(g_t2[1, 2]), list(g_d2[1, 2])),
+            rtol=1e-9,
+            atol=1e-12,
+        )
 
 
 def test_fuse_gradients_shape_mismatch_raises():
@@ -456,7 +476,9 @@ def test_cosine_similarity_special_cases():
     a = _t(rng.standard_normal(6))
     np.testing.assert_allclose(obj.cosine_similarity(a, a).item(), 1.0, rtol=1e-12)
     np.testing.assert_allclose(obj.cosine_similarity(a, -2.5 * a).item(), -1.0, rtol=1e-12)
-    np.testing.assert_allclose(obj.cosine_similarity(_t([1.0, 0.0]), _t([0.0, 5.0])).item(), 0.0, atol=1e-15)
+    np.testing.assert_allclose(
+        obj.cosine_similarity(_t([1.0, 0.0]), _t([0.0, 5.0])).item(), 0.0, atol=1e-15
+    )
     z = torch.zeros(6, dtype=F64)
     for x, y in [(a, z), (z, a), (z, z)]:
         got = obj.cosine_similarity(x, y)
@@ -579,7 +601,11 @@ def test_gaussian_log_prob_matches_torch_normal(dtype):
     actions, mean, log_std = _gauss_inputs(dtype, 60)
     got = obj.gaussian_log_prob(actions, mean, log_std)
     assert got.shape == (3, 7) and got.dtype == dtype
-    ref = torch.distributions.Normal(mean.double(), log_std.double().exp()).log_prob(actions.double()).sum(-1)
+    ref = (
+        torch.distributions.Normal(mean.double(), log_std.double().exp())
+        .log_prob(actions.double())
+        .sum(-1)
+    )
     np.testing.assert_allclose(got.double().numpy(), ref.numpy(), **_GAUSS_TOL[dtype])
 
 
@@ -592,8 +618,12 @@ def test_gaussian_kl_matches_torch_normal(dtype):
     p = torch.distributions.Normal(mean_p.double(), log_std_p.double().exp())
     q = torch.distributions.Normal(mean_q.double(), log_std_q.double().exp())
     ref = torch.distributions.kl_divergence(p, q).sum(-1)
-    np.testing.assert_allclose(got.double().numpy(), ref.numpy(), rtol=1e-5 if dtype == torch.float32 else 1e-10,
-                               atol=1e-5 if dtype == torch.float32 else 1e-10)
+    np.testing.assert_allclose(
+        got.double().numpy(),
+        ref.numpy(),
+        rtol=1e-5 if dtype == torch.float32 else 1e-10,
+        atol=1e-5 if dtype == torch.float32 else 1e-10,
+    )
     assert torch.all(got >= -1e-6)
     # KL(p || p) = 0.
     self_kl = obj.gaussian_kl(mean_p, log_std_p, mean_p, log_std_p)
@@ -629,7 +659,7 @@ def test_reverse_discounted_scan_matches_backward_loop(T):
     rng = _rng(70 + T)
     x = rng.standard_normal(T)
     c = rng.uniform(0.0, 1.0, T)
-    c[rng.random(T) < 0.1] = 0.0   # episode boundaries
+    c[rng.random(T) < 0.1] = 0.0  # episode boundaries
     c[rng.random(T) < 0.1] = 1.0
     xt, ct = _t(x), _t(c)
     got = obj.reverse_discounted_scan(xt, ct)
@@ -669,8 +699,15 @@ def test_reverse_discounted_scan_constant_discount_closed_form():
 # --------------------------------------------------------------------------- #
 
 # (real length, ends with "terminated" or "truncated")
-_CHUNKS = [(5, "truncated"), (1, "terminated"), (8, "terminated"), (3, "truncated"),
-           (1, "truncated"), (12, "terminated"), (6, "truncated")]
+_CHUNKS = [
+    (5, "truncated"),
+    (1, "terminated"),
+    (8, "terminated"),
+    (3, "truncated"),
+    (1, "truncated"),
+    (12, "terminated"),
+    (6, "truncated"),
+]
 
 
 def _build_batch(seed, K=None, chunks=_CHUNKS):
@@ -681,7 +718,9 @@ def _build_batch(seed, K=None, chunks=_CHUNKS):
     per_chunk = []
     for n, kind in chunks:
         r = rng.standard_normal((n + 1,) + tail)
-        v = rng.standard_normal((n + 1,) + tail) * 3.0  # bootstrap value nonzero even when terminated
+        v = (
+            rng.standard_normal((n + 1,) + tail) * 3.0
+        )  # bootstrap value nonzero even when terminated
         te = np.zeros(n + 1, dtype=bool)
         tr = np.zeros(n + 1, dtype=bool)
         if kind == "terminated":
@@ -694,8 +733,14 @@ def _build_batch(seed, K=None, chunks=_CHUNKS):
         trunc.append(tr)
         real.append(np.r_[np.ones(n, dtype=bool), False])
         per_chunk.append((r[:n], v, kind == "terminated"))
-    return (np.concatenate(rewards), np.concatenate(values), np.concatenate(term),
-            np.concatenate(trunc), np.concatenate(real), per_chunk)
+    return (
+        np.concatenate(rewards),
+        np.concatenate(values),
+        np.concatenate(term),
+        np.concatenate(trunc),
+        np.concatenate(real),
+        per_chunk,
+    )
 
 
 def _ref_gae_batch(per_chunk, gamma, lam, K=None):
@@ -703,8 +748,11 @@ def _ref_gae_batch(per_chunk, gamma, lam, K=None):
         return np.concatenate(ref_gae_chunks(per_chunk, gamma, lam))
     cols = []
     for k in range(K):
-        cols.append(np.concatenate(ref_gae_chunks([(r[:, k], v[:, k], te) for r, v, te in per_chunk],
-                                                  gamma, lam)))
+        cols.append(
+            np.concatenate(
+                ref_gae_chunks([(r[:, k], v[:, k], te) for r, v, te in per_chunk], gamma, lam)
+            )
+        )
     return np.stack(cols, axis=1)
 
 
@@ -714,7 +762,9 @@ _GAMMA_LAMBDA = [(0.99, 0.95), (0.9, 1.0), (0.5, 0.0), (1.0, 1.0), (0.0, 0.7)]
 @pytest.mark.parametrize("gamma,lam", _GAMMA_LAMBDA)
 def test_gae_matches_reference_1d(gamma, lam):
     rewards, values, term, trunc, real, per_chunk = _build_batch(90)
-    adv = obj.gae(_t(rewards), _t(values), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam)
+    adv = obj.gae(
+        _t(rewards), _t(values), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam
+    )
     assert adv.shape == rewards.shape
     expected = _ref_gae_batch(per_chunk, gamma, lam)
     np.testing.assert_allclose(adv.numpy()[real], expected, rtol=1e-10, atol=1e-10)
@@ -724,9 +774,12 @@ def test_gae_matches_reference_1d(gamma, lam):
 def test_gae_matches_rllib_compute_value_targets(gamma, lam):
     vp = pytest.importorskip("ray.rllib.utils.postprocessing.value_predictions")
     rewards, values, term, trunc, real, _ = _build_batch(91)
-    adv = obj.gae(_t(rewards), _t(values), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam)
-    targets = vp.compute_value_targets(values.copy(), rewards.copy(), term.astype(np.float64),
-                                       trunc.astype(np.float64), gamma, lam)
+    adv = obj.gae(
+        _t(rewards), _t(values), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam
+    )
+    targets = vp.compute_value_targets(
+        values.copy(), rewards.copy(), term.astype(np.float64), trunc.astype(np.float64), gamma, lam
+    )
     rllib_adv = targets.astype(np.float64) - values
     np.testing.assert_allclose(adv.numpy()[real], rllib_adv[real], rtol=1e-5, atol=1e-5)
 
@@ -735,28 +788,54 @@ def test_gae_matches_rllib_compute_value_targets(gamma, lam):
 def test_gae_2d_values_per_row_flags(gamma, lam):
     K = 3
     rewards, values, term, trunc, real, per_chunk = _build_batch(92, K=K)
-    adv = obj.gae(_t(rewards), _t(values), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam)
+    adv = obj.gae(
+        _t(rewards), _t(values), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam
+    )
     assert adv.shape == rewards.shape
     expected = _ref_gae_batch(per_chunk, gamma, lam, K=K)
     np.testing.assert_allclose(adv.numpy()[real], expected, rtol=1e-10, atol=1e-10)
     # Each column equals the 1-D computation and RLlib's.
     vp = pytest.importorskip("ray.rllib.utils.postprocessing.value_predictions")
     for k in range(K):
-        col = obj.gae(_t(rewards[:, k]), _t(values[:, k]), torch.as_tensor(term), torch.as_tensor(trunc),
-                      gamma, lam)
-        np.testing.assert_allclose(adv[:, k].numpy()[real], col.numpy()[real], rtol=1e-12, atol=1e-12)
-        tgt = vp.compute_value_targets(values[:, k].copy(), rewards[:, k].copy(), term.astype(np.float64),
-                                       trunc.astype(np.float64), gamma, lam)
-        np.testing.assert_allclose(adv[:, k].numpy()[real], (tgt - values[:, k])[real], rtol=1e-5, atol=1e-5)
+        col = obj.gae(
+            _t(rewards[:, k]),
+            _t(values[:, k]),
+            torch.as_tensor(term),
+            torch.as_tensor(trunc),
+            gamma,
+            lam,
+        )
+        np.testing.assert_allclose(
+            adv[:, k].numpy()[real], col.numpy()[real], rtol=1e-12, atol=1e-12
+        )
+        tgt = vp.compute_value_targets(
+            values[:, k].copy(),
+            rewards[:, k].copy(),
+            term.astype(np.float64),
+            trunc.astype(np.float64),
+            gamma,
+            lam,
+        )
+        np.testing.assert_allclose(
+            adv[:, k].numpy()[real], (tgt - values[:, k])[real], rtol=1e-5, atol=1e-5
+        )
 
 
 def test_gae_float32_and_terminated_bootstrap_ignored():
     gamma, lam = 0.99, 0.95
     rewards, values, term, trunc, real, per_chunk = _build_batch(93)
-    base = obj.gae(_t(rewards, torch.float32), _t(values, torch.float32), torch.as_tensor(term),
-                   torch.as_tensor(trunc), gamma, lam)
+    base = obj.gae(
+        _t(rewards, torch.float32),
+        _t(values, torch.float32),
+        torch.as_tensor(term),
+        torch.as_tensor(trunc),
+        gamma,
+        lam,
+    )
     assert base.dtype == torch.float32
-    np.testing.assert_allclose(base.numpy()[real], _ref_gae_batch(per_chunk, gamma, lam), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        base.numpy()[real], _ref_gae_batch(per_chunk, gamma, lam), rtol=1e-4, atol=1e-4
+    )
     # Changing the bootstrap value of a terminated chunk and every bootstrap reward
     # leaves all real rows unchanged; changing a truncated chunk's bootstrap value does not.
     boot = np.flatnonzero(~real)
@@ -767,7 +846,9 @@ def test_gae_float32_and_terminated_bootstrap_ignored():
     r2[boot] += 100.0
     v2[term_boot] += 100.0
     again = obj.gae(_t(r2), _t(v2), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam)
-    ref = obj.gae(_t(rewards), _t(values), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam)
+    ref = obj.gae(
+        _t(rewards), _t(values), torch.as_tensor(term), torch.as_tensor(trunc), gamma, lam
+    )
     np.testing.assert_allclose(again.numpy()[real], ref.numpy()[real], rtol=1e-12, atol=1e-12)
     v3 = values.copy()
     v3[trunc_boot[0]] += 100.0
@@ -795,7 +876,9 @@ def test_masked_standardize_1d_ignores_masked_rows():
     mask = rng.random(T) < 0.6
     x[~mask] = 1e6 * rng.standard_normal((~mask).sum())  # would dominate the stats if used
     got = obj.masked_standardize(_t(x), torch.as_tensor(mask)).numpy()
-    np.testing.assert_allclose(got[mask], _ref_masked_standardize_1d(x, mask)[mask], rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(
+        got[mask], _ref_masked_standardize_1d(x, mask)[mask], rtol=1e-10, atol=1e-10
+    )
     np.testing.assert_allclose(got[mask].mean(), 0.0, atol=1e-10)
     np.testing.assert_allclose(got[mask].std(), 1.0, rtol=1e-10)
     # Values in masked rows do not affect valid rows.
@@ -812,8 +895,9 @@ def test_masked_standardize_2d_per_column_and_other_dim():
     mask = rng.random(T) < 0.5
     got = obj.masked_standardize(_t(x), torch.as_tensor(mask), dim=0).numpy()
     for k in range(K):
-        np.testing.assert_allclose(got[mask, k], _ref_masked_standardize_1d(x[:, k], mask)[mask],
-                                   rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            got[mask, k], _ref_masked_standardize_1d(x[:, k], mask)[mask], rtol=1e-10, atol=1e-10
+        )
         np.testing.assert_allclose(got[mask, k].mean(), 0.0, atol=1e-10)
         np.testing.assert_allclose(got[mask, k].std(), 1.0, rtol=1e-10)
     # Along dim=1 of the transposed array: same numbers.

@@ -52,7 +52,9 @@ def test_plot_of_real_tune_runs(tune_results, tmp_path):
     import matplotlib.image
 
     depo_dir, ppo_dir = tune_results / "depo_small", tune_results / "ppo_small"
-    out = plot_results([str(depo_dir), str(ppo_dir)], str(tmp_path / "sub" / "curves.png"), title="Pendulum")
+    out = plot_results(
+        [str(depo_dir), str(ppo_dir)], str(tmp_path / "sub" / "curves.png"), title="Pendulum"
+    )
     assert out == str(tmp_path / "sub" / "curves.png")
     with open(out, "rb") as f:
         assert f.read(8) == PNG_MAGIC
@@ -108,21 +110,36 @@ def _row(steps, ens=None, members=(), div=None):
 def test_seed_aggregation_by_hand(tmp_path):
     exp = tmp_path / "handmade"
     nan = float("nan")
-    _write_trial(exp, "DEPO_Env_00000_0_seed=0", {"seed": 0, "lr": 1e-3, "num_policies": 2}, [
-        _row(100, ens=10, members=(1, 3), div=0.5),
-        _row(200, members=(2, nan)),  # no evaluation this iteration; member 1 NaN
-        _row(300, ens=30, members=(3, 5)),
-    ])
-    _write_trial(exp, "DEPO_Env_00001_1_seed=1", {"seed": 1, "lr": 1e-3, "num_policies": 2}, [
-        _row(100, ens=20, div=1.5),
-        _row(200, ens=40),
-        _row(300, ens=nan),
-        _row(400, ens=80),
-    ])
-    _write_trial(exp, "DEPO_Env_00002_2_seed=2", {"seed": 2, "lr": 1e-3, "num_policies": 2}, [
-        _row(100, ens=0),
-        _row(300, ens=90),
-    ])
+    _write_trial(
+        exp,
+        "DEPO_Env_00000_0_seed=0",
+        {"seed": 0, "lr": 1e-3, "num_policies": 2},
+        [
+            _row(100, ens=10, members=(1, 3), div=0.5),
+            _row(200, members=(2, nan)),  # no evaluation this iteration; member 1 NaN
+            _row(300, ens=30, members=(3, 5)),
+        ],
+    )
+    _write_trial(
+        exp,
+        "DEPO_Env_00001_1_seed=1",
+        {"seed": 1, "lr": 1e-3, "num_policies": 2},
+        [
+            _row(100, ens=20, div=1.5),
+            _row(200, ens=40),
+            _row(300, ens=nan),
+            _row(400, ens=80),
+        ],
+    )
+    _write_trial(
+        exp,
+        "DEPO_Env_00002_2_seed=2",
+        {"seed": 2, "lr": 1e-3, "num_policies": 2},
+        [
+            _row(100, ens=0),
+            _row(300, ens=90),
+        ],
+    )
     other_lr = {"seed": 0, "lr": 5e-4, "num_policies": 2}
     _write_trial(exp, "DEPO_Env_00003_3_seed=0", other_lr, [_row(100, ens=7)])
 
@@ -164,7 +181,9 @@ def test_runs_without_diversity_draw_no_diversity_curves(tmp_path):
     # IPPO (its params.json, the settings given, need not say use_diversity) ...
     _write_trial(exp, "IPPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2}, rows)
     # ... and DEPO's no-diversity ablation.
-    _write_trial(exp, "DEPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2, "use_diversity": False}, rows)
+    _write_trial(
+        exp, "DEPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2, "use_diversity": False}, rows
+    )
     runs = load_runs([str(exp)])
     assert sorted(r.algorithm for r in runs) == ["DEPO", "IPPO"]
     for run in runs:
@@ -172,7 +191,12 @@ def test_runs_without_diversity_draw_no_diversity_curves(tmp_path):
         assert run.curve(EVAL_ENSEMBLE) is not None
     # The same rows from a run with diversity on are a (zero) measurement.
     on = tmp_path / "depo"
-    _write_trial(on, "DEPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2}, [_row(100, div=0.0), _row(200, div=0.0)])
+    _write_trial(
+        on,
+        "DEPO_Env_00000_0_seed=0",
+        {"seed": 0, "num_policies": 2},
+        [_row(100, div=0.0), _row(200, div=0.0)],
+    )
     (run,) = load_runs([str(on)])
     np.testing.assert_allclose(run.curve(DIVERSITY).mean, [0.0, 0.0])
 
@@ -202,9 +226,15 @@ def test_only_evaluation_iterations_count_as_evaluated():
 
     ev = {"env_runners": {"episode_return_mean": 617.9}}
     # RLlib repeats iteration 40's evaluation in iteration 41's result.
-    assert evaluated({"training_iteration": 40, "config": {"evaluation_interval": 10}, "evaluation": ev})
-    assert not evaluated({"training_iteration": 41, "config": {"evaluation_interval": 10}, "evaluation": ev})
-    assert not evaluated({"training_iteration": 40, "config": {"evaluation_interval": None}, "evaluation": ev})
+    assert evaluated(
+        {"training_iteration": 40, "config": {"evaluation_interval": 10}, "evaluation": ev}
+    )
+    assert not evaluated(
+        {"training_iteration": 41, "config": {"evaluation_interval": 10}, "evaluation": ev}
+    )
+    assert not evaluated(
+        {"training_iteration": 40, "config": {"evaluation_interval": None}, "evaluation": ev}
+    )
     assert not evaluated({"training_iteration": 40, "config": {"evaluation_interval": 10}})
 
 
@@ -216,7 +246,9 @@ def test_ensemble_is_drawn_against_evaluated_members_when_they_were_evaluated(tm
 
     exp = tmp_path / "evaluated"
     rows = []
-    for i, (ens, ev, train) in enumerate([(10, (4, 8), (100, 200)), (30, (20, 40), (300, 100))], start=1):
+    for i, (ens, ev, train) in enumerate(
+        [(10, (4, 8), (100, 200)), (30, (20, 40), (300, 100))], start=1
+    ):
         r = _row(i * 100, ens=ens, members=train)
         for k, v in enumerate(ev):
             r["evaluation"][f"member_{k}"] = {"episode_return_mean": v}
@@ -228,6 +260,11 @@ def test_ensemble_is_drawn_against_evaluated_members_when_they_were_evaluated(tm
     assert _return_series(run) == [EVAL_ENSEMBLE, EVAL_MEMBER_BEST, EVAL_MEMBER_MEAN]
     # Without member evaluations the training returns stand in.
     exp2 = tmp_path / "trained"
-    _write_trial(exp2, "DEPO_Env_00000_0_seed=0", {"seed": 0, "num_policies": 2}, [_row(100, ens=1, members=(2, 3))])
+    _write_trial(
+        exp2,
+        "DEPO_Env_00000_0_seed=0",
+        {"seed": 0, "num_policies": 2},
+        [_row(100, ens=1, members=(2, 3))],
+    )
     (run2,) = load_runs([str(exp2)])
     assert _return_series(run2) == [EVAL_ENSEMBLE, TRAIN_MEMBER_BEST, TRAIN_MEMBER_MEAN]

@@ -58,10 +58,14 @@ def _gradients(learner, episodes):
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
     with learner._autocast():
         fwd = module.forward_train(batch)
-        task = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+        task = learner.compute_loss_for_module(
+            module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd
+        )
     div = learner._depo_minibatch.pop(DEFAULT_MODULE_ID).div_loss
     actor = list(module.actor.parameters()) + [module.log_std]
-    g_t = torch.cat([g.reshape(K, -1) for g in torch.autograd.grad(task, actor, retain_graph=True)], 1)
+    g_t = torch.cat(
+        [g.reshape(K, -1) for g in torch.autograd.grad(task, actor, retain_graph=True)], 1
+    )
     g_d = torch.cat([g.reshape(K, -1) for g in torch.autograd.grad(div, actor)], 1)
     return g_t.double(), g_d.double(), fwd, task
 
@@ -95,7 +99,11 @@ def test_bf16_updates_keep_fp32_weights_and_optimizer_state(episodes):
     assert all(p.dtype == torch.float32 for p in module.parameters())
     for optim in learner._named_optimizers.values():
         for state in optim.state.values():
-            assert all(v.dtype == torch.float32 for v in state.values() if torch.is_tensor(v) and v.dim() > 0)
+            assert all(
+                v.dtype == torch.float32
+                for v in state.values()
+                if torch.is_tensor(v) and v.dim() > 0
+            )
 
 
 def test_precision_setting_is_checked():

@@ -37,7 +37,6 @@ from rllib_depo.names import (
     member_key,
 )
 
-
 K = 3
 
 
@@ -58,7 +57,7 @@ def tagged_json(out, tag):
     """The JSON after ``tag`` on the child's output line that starts with it."""
     lines = [line for line in out.splitlines() if line.startswith(tag)]
     assert lines, f"no {tag!r} line in the child's output:\n{out[-5000:]}"
-    return json.loads(lines[-1][len(tag):])
+    return json.loads(lines[-1][len(tag) :])
 
 
 def learner_weights(algo):
@@ -114,7 +113,9 @@ def test_killed_env_runner_is_restarted_with_learner_weights_and_member_routing(
     algo = config.build_algo()
     try:
         assert_member_shares(algo.train(), 600)
-        pids = algo.env_runner_group.foreach_env_runner(lambda r: os.getpid(), local_env_runner=False)
+        pids = algo.env_runner_group.foreach_env_runner(
+            lambda r: os.getpid(), local_env_runner=False
+        )
         assert len(set(pids)) == 2
         os.kill(pids[0], signal.SIGKILL)
         # The next iterations complete with the surviving runner; RLlib brings the
@@ -124,7 +125,9 @@ def test_killed_env_runner_is_restarted_with_learner_weights_and_member_routing(
             result = algo.train()
             assert_member_shares(result, 600)
             if algo.env_runner_group.num_healthy_remote_workers() == 2:
-                new_pids = algo.env_runner_group.foreach_env_runner(lambda r: os.getpid(), local_env_runner=False)
+                new_pids = algo.env_runner_group.foreach_env_runner(
+                    lambda r: os.getpid(), local_env_runner=False
+                )
                 restarted = [p for p in new_pids if p not in pids]
                 if restarted:
                     break
@@ -153,7 +156,9 @@ def test_killed_env_runner_is_restarted_with_learner_weights_and_member_routing(
                 steps[int(ids[0])] += len(ep)
             return os.getpid(), steps.tolist()
 
-        per_runner = dict(algo.env_runner_group.foreach_env_runner(member_steps, local_env_runner=False))
+        per_runner = dict(
+            algo.env_runner_group.foreach_env_runner(member_steps, local_env_runner=False)
+        )
         assert per_runner[restarted[0]] == [20, 20, 20]
     finally:
         algo.stop()
@@ -188,8 +193,14 @@ register_env("DEPOPoisonPendulum", lambda ctx: PoisonReward(gym.make("Pendulum-v
     "value, num_learners, kind",
     [(float("inf"), 0, "inf"), (float("nan"), 0, "NaN"), (float("-inf"), 1, "-inf")],
 )
-def test_non_finite_reward_stops_before_the_update_naming_member_and_quantity(ray_session, value, num_learners, kind):
-    algo = small_depo_config(env="DEPOPoisonPendulum", k=K, batch=300).learners(num_learners=num_learners).build_algo()
+def test_non_finite_reward_stops_before_the_update_naming_member_and_quantity(
+    ray_session, value, num_learners, kind
+):
+    algo = (
+        small_depo_config(env="DEPOPoisonPendulum", k=K, batch=300)
+        .learners(num_learners=num_learners)
+        .build_algo()
+    )
     try:
         # Sub-env 1 of the (local) env runner is member 1's: poison its 5th reward.
         sub_env = algo.env_runner.env.unwrapped.envs[1]
@@ -221,10 +232,16 @@ def test_non_finite_observation_is_reported_by_the_connector():
     runner = SingleAgentEnvRunner(config=cfg)
     episodes = runner.sample(num_timesteps=150)
     runner.stop()
-    victim = next(ep for ep in episodes if int(ep.get_extra_model_outputs(MEMBER_INDEX_COLUMN, indices=0)) == 2)
+    victim = next(
+        ep
+        for ep in episodes
+        if int(ep.get_extra_model_outputs(MEMBER_INDEX_COLUMN, indices=0)) == 2
+    )
     victim.observations[3][1] = float("nan")  # the observation at timestep 3
     with pytest.raises(ValueError, match="member 2's observations contain NaN at 1 of its") as info:
-        learner._learner_connector(rl_module=learner.module, episodes=episodes, batch={}, shared_data={})
+        learner._learner_connector(
+            rl_module=learner.module, episodes=episodes, batch={}, shared_data={}
+        )
     assert f"first at timestep {victim.t_started + 3} of episode {victim.id_}" in str(info.value)
 
 
@@ -235,17 +252,25 @@ def test_non_finite_gradient_skips_the_update_and_leaves_weights_unchanged():
     runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
     episodes = runner.sample(num_timesteps=300)
     runner.stop()
-    out = learner._learner_connector(rl_module=learner.module, episodes=episodes, batch={}, shared_data={})
+    out = learner._learner_connector(
+        rl_module=learner.module, episodes=episodes, batch={}, shared_data={}
+    )
     cols = {k: convert_to_numpy(v) for k, v in out[DEFAULT_MODULE_ID].items()}
     n = len(cols[Postprocessing.ADVANTAGES])
 
     def update(columns):
         batch = MultiAgentBatch({DEFAULT_MODULE_ID: SampleBatch(columns)}, env_steps=n)
-        res = learner.update(batch=batch, num_epochs=1, minibatch_size=n, shuffle_batch_per_epoch=False)
+        res = learner.update(
+            batch=batch, num_epochs=1, minibatch_size=n, shuffle_batch_per_epoch=False
+        )
         return convert_to_numpy(res)[DEFAULT_MODULE_ID]
 
     module = learner.module[DEFAULT_MODULE_ID].unwrapped()
-    trained = lambda: {k: v.detach().clone() for k, v in module.state_dict().items() if not k.startswith("target_actor")}
+    trained = lambda: {
+        k: v.detach().clone()
+        for k, v in module.state_dict().items()
+        if not k.startswith("target_actor")
+    }
     before = trained()
     adam_before = convert_to_numpy(learner._get_optimizer_state())
     poisoned = dict(cols)
@@ -256,7 +281,9 @@ def test_non_finite_gradient_skips_the_update_and_leaves_weights_unchanged():
     after = trained()
     for key in before:
         assert torch.equal(before[key], after[key]), key
-    for x, y in zip(_leaves(adam_before), _leaves(convert_to_numpy(learner._get_optimizer_state()))):
+    for x, y in zip(
+        _leaves(adam_before), _leaves(convert_to_numpy(learner._get_optimizer_state()))
+    ):
         np.testing.assert_array_equal(x, y)
     assert all(torch.isfinite(p).all() for p in module.state_dict().values())
     # A finite batch afterwards trains normally.
@@ -271,14 +298,19 @@ def test_one_members_non_finite_gradient_skips_only_that_members_step():
     runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
     episodes = runner.sample(num_timesteps=300)
     runner.stop()
-    out = learner._learner_connector(rl_module=learner.module, episodes=episodes, batch={}, shared_data={})
+    out = learner._learner_connector(
+        rl_module=learner.module, episodes=episodes, batch={}, shared_data={}
+    )
     cols = {k: convert_to_numpy(v) for k, v in out[DEFAULT_MODULE_ID].items()}
     n = len(cols[Postprocessing.ADVANTAGES])
     cols[DIV_ADVANTAGES] = cols[DIV_ADVANTAGES].copy()
     cols[DIV_ADVANTAGES][5, 1] = np.nan  # member 1's diversity gradient only
     module = learner.module[DEFAULT_MODULE_ID].unwrapped()
     before = {k: v.detach().clone() for k, v in module.named_parameters()}
-    adam_before = {id(p): {k: v.clone() for k, v in st.items()} for p, st in learner.get_optimizer().state.items()}
+    adam_before = {
+        id(p): {k: v.clone() for k, v in st.items()}
+        for p, st in learner.get_optimizer().state.items()
+    }
     batch = MultiAgentBatch({DEFAULT_MODULE_ID: SampleBatch(cols)}, env_steps=n)
     res = learner.update(batch=batch, num_epochs=1, minibatch_size=n, shuffle_batch_per_epoch=False)
     stats = convert_to_numpy(res)[DEFAULT_MODULE_ID]
@@ -288,7 +320,9 @@ def test_one_members_non_finite_gradient_skips_only_that_members_step():
         if name.startswith("target_actor"):
             continue
         assert torch.equal(p[1], before[name][1]), name  # member 1 untouched
-        assert not torch.equal(p[0], before[name][0]) and not torch.equal(p[2], before[name][2]), name
+        assert not torch.equal(p[0], before[name][0]) and not torch.equal(p[2], before[name][2]), (
+            name
+        )
         for key, value in learner.get_optimizer().state[p].items():
             if value.dim() > 0:
                 old = adam_before.get(id(p), {}).get(key, torch.zeros_like(value))
@@ -445,10 +479,14 @@ def test_tune_restores_an_interrupted_trial_from_its_checkpoint(tmp_path):
     assert restored["training_iteration"] == 4
     with open(os.path.join(restored["path"], "result.json")) as f:
         rows = [json.loads(line) for line in f if line.strip()]
-    resumed = [r for r in rows if r["iterations_since_restore"] == 1 and r["training_iteration"] > 1]
+    resumed = [
+        r for r in rows if r["iterations_since_restore"] == 1 and r["training_iteration"] > 1
+    ]
     # The restored trial went on from a checkpoint (iteration >= 2), not from 1.
     assert resumed, [(r["training_iteration"], r["iterations_since_restore"]) for r in rows]
-    assert [r["training_iteration"] for r in rows if r["iterations_since_restore"] == 1].count(1) == 1
+    assert [r["training_iteration"] for r in rows if r["iterations_since_restore"] == 1].count(
+        1
+    ) == 1
     assert rows[-1]["training_iteration"] == 4
 
 
@@ -545,8 +583,14 @@ def test_bad_setting_is_rejected_by_validate_naming_value_and_fix(row, no_actors
 @pytest.mark.parametrize(
     "env, parts",
     [
-        ("CartPole-v1", ["1-D continuous (Box) action space; got Discrete(2)", "Use a continuous-control env"]),
-        ("NoSuchEnv-v0", ["DEPO cannot create env 'NoSuchEnv-v0'", "register it with ray.tune.register_env"]),
+        (
+            "CartPole-v1",
+            ["1-D continuous (Box) action space; got Discrete(2)", "Use a continuous-control env"],
+        ),
+        (
+            "NoSuchEnv-v0",
+            ["DEPO cannot create env 'NoSuchEnv-v0'", "register it with ray.tune.register_env"],
+        ),
     ],
 )
 def test_bad_env_is_rejected_at_build_before_env_runners_start(env, parts, no_actors):

@@ -68,7 +68,9 @@ def loss_stats(learner, batch):
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
     learner._depo_iteration.clear()
     fwd = module.forward_train(batch)
-    learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    learner.compute_loss_for_module(
+        module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd
+    )
     learner._depo_minibatch.clear()
     return {name: v.numpy() for name, v in learner._depo_iteration[DEFAULT_MODULE_ID].sums.items()}
 
@@ -88,7 +90,11 @@ def test_evaluation_is_deterministic_unless_asked_otherwise(config_cls):
     config = config_cls().environment(ENV).evaluation(evaluation_interval=1)
     assert config.get_evaluation_config_object().explore is False
     assert ppo_config_like(config).get_evaluation_config_object().explore is False
-    exploring = config_cls().environment(ENV).evaluation(evaluation_interval=1, evaluation_config={"explore": True})
+    exploring = (
+        config_cls()
+        .environment(ENV)
+        .evaluation(evaluation_interval=1, evaluation_config={"explore": True})
+    )
     assert exploring.get_evaluation_config_object().explore is True
     assert ppo_config_like(exploring).get_evaluation_config_object().explore is True
     # Training still explores: members sample their own actions.
@@ -109,7 +115,9 @@ def test_kl_to_behaviour_and_to_own_old_policy_match_numpy():
     obs = own_batch[Columns.OBS].double().numpy()
     old_mu = all_means(module, obs)  # (K, B, A), before the update
     old_ls = module.log_std.detach().double().numpy()
-    np.testing.assert_allclose(own_batch[OLD_MEANS].numpy().transpose(1, 0, 2), old_mu, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        own_batch[OLD_MEANS].numpy().transpose(1, 0, 2), old_mu, rtol=1e-5, atol=1e-5
+    )
     np.testing.assert_allclose(own_batch[OLD_LOG_STD].numpy()[0], old_ls, rtol=0, atol=0)
 
     # Before any step the own-policy KL is 0; after a step both KLs follow numpy.
@@ -125,7 +133,9 @@ def test_kl_to_behaviour_and_to_own_old_policy_match_numpy():
     b_mu, b_ls = dist[:, :3], dist[:, 3:]
     behaviour_ref = numpy_kl(b_mu[None], b_ls[None], new_mu, new_ls[:, None])[:, valid].mean(1)
     np.testing.assert_allclose(loss_stats(own_learner, own_batch)[kl_row], own_ref, rtol=1e-4)
-    np.testing.assert_allclose(loss_stats(behaviour_learner, behaviour_batch)[kl_row], behaviour_ref, rtol=1e-4)
+    np.testing.assert_allclose(
+        loss_stats(behaviour_learner, behaviour_batch)[kl_row], behaviour_ref, rtol=1e-4
+    )
     # On other members' rows the two measure different things.
     assert np.abs(own_ref - behaviour_ref).min() > 1e-3
 
@@ -142,7 +152,9 @@ def test_kl_gradient_pulls_each_member_toward_its_reference(reference):
     perturb_actor(module, scale=0.2)
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
     fwd = module.forward_train(batch)
-    loss = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    loss = learner.compute_loss_for_module(
+        module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd
+    )
     (g,) = torch.autograd.grad(loss, fwd["depo_means"])  # (K, B, A)
     mu = fwd["depo_means"].detach().double().numpy()
     if reference == "own":
@@ -190,8 +202,12 @@ def test_diversity_reward_and_eq6_average_use_executed_actions_when_bounded(boun
     np.testing.assert_allclose(batch[DIV_REWARDS].double().numpy().T, ref, rtol=1e-4, atol=1e-5)
     # The diagnostics: spread among current members, fraction out of bounds.
     spread = np.square(mu[:, None] - mu[None]).sum(-1).mean(1)
-    np.testing.assert_allclose(batch[MEMBER_SPREAD_COLUMN].double().numpy().T, spread, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(batch[OUT_OF_BOUNDS_COLUMN].double().numpy().T, (np.abs(mu) > 1).mean(-1), atol=1e-6)
+    np.testing.assert_allclose(
+        batch[MEMBER_SPREAD_COLUMN].double().numpy().T, spread, rtol=1e-4, atol=1e-5
+    )
+    np.testing.assert_allclose(
+        batch[OUT_OF_BOUNDS_COLUMN].double().numpy().T, (np.abs(mu) > 1).mean(-1), atol=1e-6
+    )
     # Eq. 6, deterministic: the average of the (executed) member means.
     module.set_policy_mode("ensemble")
     out = module.forward_inference({Columns.OBS: batch[Columns.OBS][:50]})
@@ -213,7 +229,9 @@ def test_exploring_bounded_ensemble_averages_clipped_member_samples():
     with torch.no_grad():
         module.log_std.fill_(1.0)
     acts = module.forward_exploration({Columns.OBS: obs})[Columns.ACTIONS]
-    assert acts.abs().max() <= 1.0 and not torch.allclose(acts, torch.as_tensor(ref, dtype=acts.dtype))
+    assert acts.abs().max() <= 1.0 and not torch.allclose(
+        acts, torch.as_tensor(ref, dtype=acts.dtype)
+    )
 
 
 # ---- grad_clip_scope -----------------------------------------------------------
@@ -226,14 +244,21 @@ def _gradients(scope, grad_clip, episodes=None):
     module = module_of(learner)
     config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
     fwd = module.forward_train(batch)
-    loss = learner.compute_loss_for_module(module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd)
+    loss = learner.compute_loss_for_module(
+        module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd
+    )
     grads = learner.postprocess_gradients(learner.compute_gradients({DEFAULT_MODULE_ID: loss}))
     nets = {
         "actor": list(module.actor.parameters()) + [module.log_std],
         "critic": list(module.critic.parameters()),
         "dvn": list(module.dvn.parameters()),
     }
-    flat = {n: torch.cat([grads[learner.get_param_ref(p)].reshape(K, -1) for p in ps], 1).double().numpy() for n, ps in nets.items()}
+    flat = {
+        n: torch.cat([grads[learner.get_param_ref(p)].reshape(K, -1) for p in ps], 1)
+        .double()
+        .numpy()
+        for n, ps in nets.items()
+    }
     return flat, episodes
 
 
@@ -243,7 +268,7 @@ def test_gradient_clipping_scope_against_norms_of_the_unclipped_gradients(scope)
     norms = {n: np.linalg.norm(g, axis=1) for n, g in raw.items()}
     clip = 0.5 * min(v.min() for v in norms.values())  # every piece of every member is clipped
     clipped, _ = _gradients(scope, clip, episodes)
-    member_norm = np.sqrt(sum(v ** 2 for v in norms.values()))
+    member_norm = np.sqrt(sum(v**2 for v in norms.values()))
     for name, g in raw.items():
         factor = clip / (member_norm if scope == "member" else norms[name])
         np.testing.assert_allclose(clipped[name], g * factor[:, None], rtol=1e-4, atol=1e-9)
@@ -260,7 +285,9 @@ def _filter_pieces(config):
 
     env = gym.vector.SyncVectorEnv([lambda: gym.make(ENV)])
     pipe = config.build_env_to_module_connector(env=env)
-    return [(type(c).__name__, c._update_stats) for c in pipe.connectors if isinstance(c, MeanStdFilter)]
+    return [
+        (type(c).__name__, c._update_stats) for c in pipe.connectors if isinstance(c, MeanStdFilter)
+    ]
 
 
 def test_mean_std_filter_updates_in_training_and_is_frozen_in_evaluation():
@@ -275,7 +302,9 @@ def test_mean_std_filter_updates_in_training_and_is_frozen_in_evaluation():
 
 
 def _filter_count(env_runner):
-    (piece,) = [c for c in env_runner._env_to_module.connectors if type(c).__name__ == "MeanStdFilter"]
+    (piece,) = [
+        c for c in env_runner._env_to_module.connectors if type(c).__name__ == "MeanStdFilter"
+    ]
     return int(piece.get_state()[None]["running_stats"][0]["num_pushes"])
 
 
@@ -330,7 +359,9 @@ def test_unknown_observation_filter_is_refused():
 
 def test_diagnostics_are_logged_for_every_member():
     _, learner, _, episodes = build(use_diversity=False)
-    results = learner.update(episodes=copy.deepcopy(episodes), num_epochs=1, minibatch_size=300)[DEFAULT_MODULE_ID]
+    results = learner.update(episodes=copy.deepcopy(episodes), num_epochs=1, minibatch_size=300)[
+        DEFAULT_MODULE_ID
+    ]
     for name in (MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS):
         assert name in results and f"member_0/{name}" in results
     assert float(results[MEMBER_SPREAD].peek()) > 0.0

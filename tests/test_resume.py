@@ -126,7 +126,12 @@ def run_worker(tmp_path, mode, name, num_env_runners, disable_resume=False):
     script.write_text(WORKER)
     out = tmp_path / f"{name}.pkl"
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, OMP_NUM_THREADS="1", RAY_DEDUP_LOGS="0", DEPO_TEST_ENV_RUNNERS=str(num_env_runners))
+    env = dict(
+        os.environ,
+        OMP_NUM_THREADS="1",
+        RAY_DEDUP_LOGS="0",
+        DEPO_TEST_ENV_RUNNERS=str(num_env_runners),
+    )
     env["PYTHONPATH"] = repo + os.pathsep + env.get("PYTHONPATH", "")
     if disable_resume:
         env["DEPO_TEST_DISABLE_RESUME"] = "1"
@@ -162,7 +167,9 @@ def assert_same(a, b):
     for part in ("actor.", "critic.", "dvn.", "target_actor.", "log_std"):
         assert any(k.startswith(module + part) for k in la), part
     assert sum(k.startswith("optimizer/") for k in la) > 20
-    assert f"depo_kl_coeffs/{DEFAULT_MODULE_ID}" in la and any(k.startswith("depo_rng/") for k in la)
+    assert f"depo_kl_coeffs/{DEFAULT_MODULE_ID}" in la and any(
+        k.startswith("depo_rng/") for k in la
+    )
     mismatched = []
     for key in sorted(la):
         if key.startswith("metrics_logger/") and any(t in key for t in TIME_METRICS):
@@ -176,11 +183,18 @@ def assert_same(a, b):
             mismatched.append(key)
     assert not mismatched, f"{len(mismatched)} learner state entries differ: {mismatched[:20]}"
     for key in a["envs"]:
-        np.testing.assert_allclose(a["envs"][key], b["envs"][key], rtol=1e-6, atol=1e-7, err_msg=key)
+        np.testing.assert_allclose(
+            a["envs"][key], b["envs"][key], rtol=1e-6, atol=1e-7, err_msg=key
+        )
     sa, sb = a["summary"], b["summary"]
     assert sa.keys() == sb.keys()
     for key in sa:
-        np.testing.assert_allclose(np.asarray(sa[key], dtype=np.float64), np.asarray(sb[key], dtype=np.float64), rtol=1e-6, err_msg=key)
+        np.testing.assert_allclose(
+            np.asarray(sa[key], dtype=np.float64),
+            np.asarray(sb[key], dtype=np.float64),
+            rtol=1e-6,
+            err_msg=key,
+        )
 
 
 def train_save_restore(tmp_path, num_env_runners):

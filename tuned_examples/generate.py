@@ -92,9 +92,7 @@ def write(env, kind, p, out_dir=HERE):
         f"  run: {run}\n"
         "  stop:\n"
         "    num_env_steps_sampled_lifetime: 50000000\n"
-        "  config:\n"
-        + COMMON.format(**p)
-        + extra
+        "  config:\n" + COMMON.format(**p) + extra
     )
     with open(os.path.join(out_dir, f"{lower}-{kind}.yaml"), "w") as f:
         f.write(text)

@@ -33,17 +33,53 @@ def _add_train(sub):
             "(ensemble) return and mean diversity. Every key is checked before Ray starts."
         ),
     )
-    p.add_argument("source", choices=["file"], help="where the experiments come from: `file` (a YAML tuned example)")
+    p.add_argument(
+        "source",
+        choices=["file"],
+        help="where the experiments come from: `file` (a YAML tuned example)",
+    )
     p.add_argument("path", help="the YAML file, e.g. tuned_examples/inverted-pendulum-depo.yaml")
-    p.add_argument("--stop", help="JSON object of stopping criteria merged over the file's, e.g. '{\"training_iteration\": 5}'")
-    p.add_argument("--config", help="JSON object of config keys merged over the file's, e.g. '{\"num_env_runners\": 0}'")
-    p.add_argument("--storage-path", help="where Tune writes results and checkpoints (default ~/ray_results)")
-    p.add_argument("--checkpoint-freq", type=int, default=10, help="checkpoint every N iterations, and at the end (default 10; 0: only at the end)")
-    p.add_argument("--num-samples", type=int, default=1, help="trials per experiment; with a seed, trial i uses seed + i (default 1)")
+    p.add_argument(
+        "--stop",
+        help="JSON object of stopping criteria merged over the file's, e.g. '{\"training_iteration\": 5}'",
+    )
+    p.add_argument(
+        "--config",
+        help="JSON object of config keys merged over the file's, e.g. '{\"num_env_runners\": 0}'",
+    )
+    p.add_argument(
+        "--storage-path", help="where Tune writes results and checkpoints (default ~/ray_results)"
+    )
+    p.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        default=10,
+        help="checkpoint every N iterations, and at the end (default 10; 0: only at the end)",
+    )
+    p.add_argument(
+        "--num-samples",
+        type=int,
+        default=1,
+        help="trials per experiment; with a seed, trial i uses seed + i (default 1)",
+    )
     p.add_argument("--seed", type=int, help="config seed (overrides the file's)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run of the same experiment name and storage path from its last checkpoints, with the settings it was started with")
-    p.add_argument("--num-cpus", type=int, help="CPUs for a local Ray instance (ignored when RAY_ADDRESS points at a cluster)")
-    p.add_argument("--verbose", type=int, default=0, choices=[0, 1, 2], help="Tune's own console output (default 0: only this command's progress lines)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run of the same experiment name and storage path from its last checkpoints, with the settings it was started with",
+    )
+    p.add_argument(
+        "--num-cpus",
+        type=int,
+        help="CPUs for a local Ray instance (ignored when RAY_ADDRESS points at a cluster)",
+    )
+    p.add_argument(
+        "--verbose",
+        type=int,
+        default=0,
+        choices=[0, 1, 2],
+        help="Tune's own console output (default 0: only this command's progress lines)",
+    )
     p.set_defaults(func=cmd_train)
 
 
@@ -58,7 +94,9 @@ def _add_evaluate(sub):
             "machine without a display."
         ),
     )
-    p.add_argument("checkpoint", help="checkpoint folder (algo.save_to_path() or Tune's checkpoint_NNNNNN)")
+    p.add_argument(
+        "checkpoint", help="checkpoint folder (algo.save_to_path() or Tune's checkpoint_NNNNNN)"
+    )
     p.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -67,9 +105,13 @@ def _add_evaluate(sub):
         "member and aggregation; default: the checkpoint's configured aggregation",
     )
     g.add_argument("--member", type=int, help="DEPO/IPPO: act as member K alone")
-    p.add_argument("--explore", action="store_true", help="sample actions instead of acting deterministically")
+    p.add_argument(
+        "--explore", action="store_true", help="sample actions instead of acting deterministically"
+    )
     p.add_argument("--seed", type=int, help="env seed (default: the checkpoint config's)")
-    p.add_argument("--video", help="write one episode to this .gif (or .mp4 with imageio-ffmpeg installed)")
+    p.add_argument(
+        "--video", help="write one episode to this .gif (or .mp4 with imageio-ffmpeg installed)"
+    )
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -83,8 +125,18 @@ def _add_plot(sub):
             "trials of one folder that differ only in seed are one curve with a shaded spread."
         ),
     )
-    p.add_argument("result_dirs", nargs="+", metavar="RESULT_DIR", help="Tune experiment folders (or trial folders)")
-    p.add_argument("-o", "--output", default="learning_curves.png", help="PNG to write (default learning_curves.png)")
+    p.add_argument(
+        "result_dirs",
+        nargs="+",
+        metavar="RESULT_DIR",
+        help="Tune experiment folders (or trial folders)",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        default="learning_curves.png",
+        help="PNG to write (default learning_curves.png)",
+    )
     p.add_argument("--title", help="figure title")
     p.set_defaults(func=cmd_plot)
 
@@ -96,13 +148,19 @@ def _add_export(sub):
         description=(
             "Write a deterministic observation -> action model of a DEPO / IPPO / PPO checkpoint "
             "(observation filter, policy, action unsquashing) that runs without Ray: ONNX "
-            "(-o policy.onnx; needs `pip install \"rllib-depo[export]\"`) or TorchScript (-o policy.pt)."
+            '(-o policy.onnx; needs `pip install "rllib-depo[export]"`) or TorchScript (-o policy.pt).'
         ),
     )
-    p.add_argument("checkpoint", help="checkpoint folder (algo.save_to_path() or Tune's checkpoint_NNNNNN)")
-    p.add_argument("-o", "--output", required=True, help="file to write: .onnx, or .pt / .ts for TorchScript")
+    p.add_argument(
+        "checkpoint", help="checkpoint folder (algo.save_to_path() or Tune's checkpoint_NNNNNN)"
+    )
+    p.add_argument(
+        "-o", "--output", required=True, help="file to write: .onnx, or .pt / .ts for TorchScript"
+    )
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--aggregation", help="DEPO/IPPO: average (Eq. 6, default), median, elite or voting")
+    g.add_argument(
+        "--aggregation", help="DEPO/IPPO: average (Eq. 6, default), median, elite or voting"
+    )
     g.add_argument("--member", type=int, help="DEPO/IPPO: member K alone")
     p.set_defaults(func=cmd_export)
 
@@ -118,7 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Train, evaluate and plot DEPO (and PPO / IPPO baselines) with Ray RLlib.",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,evaluate,plot,export,keys}")
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="{train,evaluate,plot,export,keys}"
+    )
     _add_train(sub)
     _add_evaluate(sub)
     _add_plot(sub)
@@ -192,7 +252,9 @@ def cmd_train(args) -> int:
         # A local Ray instance: what it will offer is known before it starts.
         have = local_resources(args.num_cpus)
         for exp in experiments:
-            problem = needs[exp.name] and resource_message(exp, needs[exp.name], have, "this machine's Ray instance")
+            problem = needs[exp.name] and resource_message(
+                exp, needs[exp.name], have, "this machine's Ray instance"
+            )
             if problem and not args.resume:
                 raise UserInputError(problem)
     import ray
@@ -202,9 +264,14 @@ def cmd_train(args) -> int:
         # A cluster may add nodes (autoscaler): warn, do not refuse.
         have = {k: float(v) for k, v in ray.cluster_resources().items() if k in ("CPU", "GPU")}
         for exp in experiments:
-            problem = needs[exp.name] and resource_message(exp, needs[exp.name], have, "the cluster (now)")
+            problem = needs[exp.name] and resource_message(
+                exp, needs[exp.name], have, "the cluster (now)"
+            )
             if problem:
-                print(f"{PROG} train: warning: {problem} Ignore this if an autoscaler adds nodes.", file=sys.stderr)
+                print(
+                    f"{PROG} train: warning: {problem} Ignore this if an autoscaler adds nodes.",
+                    file=sys.stderr,
+                )
     status = EXIT_OK
     try:
         for exp in experiments:
@@ -240,7 +307,9 @@ def cmd_evaluate(args) -> int:
     if args.episodes < 1:
         raise UserInputError(f"--episodes {args.episodes} must be >= 1.")
     if args.aggregation not in (None, "all") + AGGREGATIONS:
-        raise UserInputError(f"--aggregation {args.aggregation!r} is unknown: use one of {', '.join(AGGREGATIONS + ('all',))}.")
+        raise UserInputError(
+            f"--aggregation {args.aggregation!r} is unknown: use one of {', '.join(AGGREGATIONS + ('all',))}."
+        )
     if args.video:
         check_video_path(args.video)
         if not os.environ.get("DISPLAY"):
@@ -248,27 +317,41 @@ def cmd_evaluate(args) -> int:
             os.environ.setdefault("MUJOCO_GL", "egl")
     policy = CheckpointPolicy(args.checkpoint, seed=args.seed)
     try:
-        print(f"{policy.algo_cls.__name__} checkpoint {policy.path} on {policy._config.env}", flush=True)
+        print(
+            f"{policy.algo_cls.__name__} checkpoint {policy.path} on {policy._config.env}",
+            flush=True,
+        )
         member_runs = []
         if args.aggregation in ("elite", "median", "all") and policy.is_depo:
             chosen = policy.chosen_members()
             if min(chosen.values()) < 0:
                 member_runs = policy.select_members(args.episodes, explore=args.explore)
                 chosen = policy.chosen_members()
-                print(f"no member ranking recorded in the checkpoint; scored the members: elite {chosen['elite']}, median {chosen['median']}")
+                print(
+                    f"no member ranking recorded in the checkpoint; scored the members: elite {chosen['elite']}, median {chosen['median']}"
+                )
             else:
-                print(f"members recorded in the checkpoint: elite {chosen['elite']}, median {chosen['median']}")
+                print(
+                    f"members recorded in the checkpoint: elite {chosen['elite']}, median {chosen['median']}"
+                )
         if args.aggregation == "all":
             if not policy.is_depo:
                 raise UserInputError("--aggregation all applies to DEPO / IPPO ensembles.")
-            runs = member_runs or [policy.run(args.episodes, member=k, explore=args.explore) for k in range(policy.num_policies)]
-            runs += [policy.run(args.episodes, aggregation=a, explore=args.explore) for a in AGGREGATIONS]
+            runs = member_runs or [
+                policy.run(args.episodes, member=k, explore=args.explore)
+                for k in range(policy.num_policies)
+            ]
+            runs += [
+                policy.run(args.episodes, aggregation=a, explore=args.explore) for a in AGGREGATIONS
+            ]
         else:
             runs = [policy.run(args.episodes, args.aggregation, args.member, args.explore)]
         names = dict(zip(AGGREGATIONS, EVAL_AGGREGATIONS))
         for r in runs:
             label = names.get(r.policy, r.policy)
-            print(f"{label:>10}: return {r.mean:.2f} +- {r.std:.2f} over {len(r.returns)} episodes (mean length {sum(r.lengths) / len(r.lengths):.0f})")
+            print(
+                f"{label:>10}: return {r.mean:.2f} +- {r.std:.2f} over {len(r.returns)} episodes (mean length {sum(r.lengths) / len(r.lengths):.0f})"
+            )
     finally:
         policy.close()
     if args.video:
@@ -348,7 +431,10 @@ def main(argv: Optional[List[str]] = None, prog: str = "rllib-depo") -> int:
         print(f"{PROG} {args.command}: error: {in_flag_terms(str(e))}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"{PROG} {args.command}: interrupted; `{PROG} train ... --resume` continues a training run.", file=sys.stderr)
+        print(
+            f"{PROG} {args.command}: interrupted; `{PROG} train ... --resume` continues a training run.",
+            file=sys.stderr,
+        )
         return EXIT_INTERRUPTED
 
 

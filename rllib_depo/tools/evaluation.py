@@ -44,9 +44,15 @@ def load_checkpoint_config(path: str):
 
     path = os.path.abspath(os.path.expanduser(path))
     if not os.path.exists(path):
-        raise UserInputError(f"checkpoint {path!r} does not exist. Give the folder `algo.save_to_path()` or Tune wrote (…/checkpoint_000010).")
+        raise UserInputError(
+            f"checkpoint {path!r} does not exist. Give the folder `algo.save_to_path()` or Tune wrote (…/checkpoint_000010)."
+        )
     meta_file = os.path.join(path, "class_and_ctor_args.pkl")
-    if not os.path.isdir(path) or not os.path.exists(meta_file) or not os.path.exists(os.path.join(path, "rllib_checkpoint.json")):
+    if (
+        not os.path.isdir(path)
+        or not os.path.exists(meta_file)
+        or not os.path.exists(os.path.join(path, "rllib_checkpoint.json"))
+    ):
         raise UserInputError(
             f"{path!r} is not an RLlib algorithm checkpoint (no rllib_checkpoint.json / "
             "class_and_ctor_args.pkl in it). Give a folder written by `algo.save_to_path()` or a "
@@ -58,7 +64,9 @@ def load_checkpoint_config(path: str):
         with open(meta_file, "rb") as f:
             meta = pickle.load(f)
     except Exception as e:  # unpickling a class from a package that is not installed
-        raise UserInputError(f"cannot read {meta_file}: {type(e).__name__}: {e}. Install the package that trained it.") from None
+        raise UserInputError(
+            f"cannot read {meta_file}: {type(e).__name__}: {e}. Install the package that trained it."
+        ) from None
     algo_cls = meta.get("class")
     if not (isinstance(algo_cls, type) and issubclass(algo_cls, Algorithm)):
         raise UserInputError(f"{path!r} holds a {algo_cls!r} checkpoint, not an RLlib algorithm's.")
@@ -80,7 +88,14 @@ def load_checkpoint_config(path: str):
 class CheckpointPolicy:
     """The trained module of a checkpoint inside one local env runner."""
 
-    def __init__(self, path: str, *, num_envs: Optional[int] = None, render: bool = False, seed: Optional[int] = None):
+    def __init__(
+        self,
+        path: str,
+        *,
+        num_envs: Optional[int] = None,
+        render: bool = False,
+        seed: Optional[int] = None,
+    ):
         from ray.rllib.core.rl_module.rl_module import RLModule
         from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 
@@ -122,7 +137,9 @@ class CheckpointPolicy:
         # Weights: the learner's module (the env runner's copy may lag a sync behind).
         module_dir = os.path.join(self.path, _RL_MODULE_PATH, "default_policy")
         if not os.path.isdir(module_dir):
-            raise UserInputError(f"{self.path!r} has no trained module at {module_dir}; the checkpoint is incomplete.")
+            raise UserInputError(
+                f"{self.path!r} has no trained module at {module_dir}; the checkpoint is incomplete."
+            )
         trained = RLModule.from_checkpoint(module_dir)
         self.module = unwrap_module(self.runner.module)
         self.module.set_state(trained.get_state(inference_only=True))
@@ -147,18 +164,25 @@ class CheckpointPolicy:
             return "policy"
         if member is not None:
             if not 0 <= member < self.num_policies:
-                raise UserInputError(f"member={member} is out of range: this ensemble has members 0..{self.num_policies - 1}.")
+                raise UserInputError(
+                    f"member={member} is out of range: this ensemble has members 0..{self.num_policies - 1}."
+                )
             self.module.set_policy_mode(member)
             return f"member_{member}"
         if aggregation is not None and aggregation not in AGGREGATIONS:
-            raise UserInputError(f"aggregation={aggregation!r} is unknown: use one of {', '.join(AGGREGATIONS)}.")
+            raise UserInputError(
+                f"aggregation={aggregation!r} is unknown: use one of {', '.join(AGGREGATIONS)}."
+            )
         mode = aggregation or self.module.aggregation
         self.module.set_policy_mode(mode)
         return mode
 
     def chosen_members(self) -> Dict[str, int]:
         """The elite and median members the checkpoint recorded (-1: never evaluated)."""
-        return {"elite": int(self.module.elite_member.item()), "median": int(self.module.median_member.item())}
+        return {
+            "elite": int(self.module.elite_member.item()),
+            "median": int(self.module.median_member.item()),
+        }
 
     def select_members(self, num_episodes: int, explore: bool = False) -> List[EvaluationResult]:
         """Score every member and record the elite / median, as `DEPO.evaluate` does
@@ -171,15 +195,30 @@ class CheckpointPolicy:
 
     # -- episodes -----------------------------------------------------------------
 
-    def run(self, num_episodes: int, aggregation: Optional[str] = None, member: Optional[int] = None, explore: bool = False) -> EvaluationResult:
+    def run(
+        self,
+        num_episodes: int,
+        aggregation: Optional[str] = None,
+        member: Optional[int] = None,
+        explore: bool = False,
+    ) -> EvaluationResult:
         if not isinstance(num_episodes, int) or num_episodes < 1:
             raise UserInputError(f"num_episodes={num_episodes!r} must be an integer >= 1.")
         name = self.set_policy(aggregation, member)
         episodes = self.runner.sample(num_episodes=num_episodes, explore=explore)
         done = [e for e in episodes if e.is_done][:num_episodes]
-        return EvaluationResult(name, [float(e.get_return()) for e in done], [int(len(e)) for e in done])
+        return EvaluationResult(
+            name, [float(e.get_return()) for e in done], [int(len(e)) for e in done]
+        )
 
-    def record(self, out_path: str, aggregation: Optional[str] = None, member: Optional[int] = None, explore: bool = False, fps: int = 30) -> EvaluationResult:
+    def record(
+        self,
+        out_path: str,
+        aggregation: Optional[str] = None,
+        member: Optional[int] = None,
+        explore: bool = False,
+        fps: int = 30,
+    ) -> EvaluationResult:
         """Run one episode and write its frames to ``out_path`` (.gif, or .mp4 with imageio-ffmpeg)."""
         check_video_path(out_path)
         self.frames = []
@@ -189,7 +228,9 @@ class CheckpointPolicy:
         finally:
             self._recording = False
         if not self.frames:
-            raise UserInputError(f"env {self._config.env!r} rendered no frames with render_mode='rgb_array'.")
+            raise UserInputError(
+                f"env {self._config.env!r} rendered no frames with render_mode='rgb_array'."
+            )
         write_video(self.frames, out_path, fps=fps, env_fps=self._env_fps())
         return result
 
@@ -232,10 +273,14 @@ def check_video_path(out_path: str) -> None:
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
-            raise UserInputError("an .mp4 video needs `pip install imageio imageio-ffmpeg`; or write a .gif (Pillow, installed).") from None
+            raise UserInputError(
+                "an .mp4 video needs `pip install imageio imageio-ffmpeg`; or write a .gif (Pillow, installed)."
+            ) from None
 
 
-def write_video(frames: List[np.ndarray], out_path: str, fps: int = 30, env_fps: int = 30, max_side: int = 320) -> None:
+def write_video(
+    frames: List[np.ndarray], out_path: str, fps: int = 30, env_fps: int = 30, max_side: int = 320
+) -> None:
     """Frames (H, W, 3 uint8) to a GIF (Pillow) or MP4 (imageio-ffmpeg), at about ``fps``."""
     from PIL import Image
 
@@ -247,7 +292,9 @@ def write_video(frames: List[np.ndarray], out_path: str, fps: int = 30, env_fps:
         images.append(img)
     real_fps = env_fps / step
     if out_path.lower().endswith(".gif"):
-        images[0].save(out_path, save_all=True, append_images=images[1:], duration=int(1000 / real_fps), loop=0)
+        images[0].save(
+            out_path, save_all=True, append_images=images[1:], duration=int(1000 / real_fps), loop=0
+        )
     else:
         import imageio
 

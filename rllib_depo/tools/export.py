@@ -75,19 +75,30 @@ class _GaussianMean(nn.Module):
 
         if self.mean_net is not None:
             return self.mean_net(self.module.encoder({Columns.OBS: x})[ENCODER_OUT][ACTOR])
-        return self.module.forward_inference({Columns.OBS: x})[Columns.ACTION_DIST_INPUTS][..., : self.act_dim]
+        return self.module.forward_inference({Columns.OBS: x})[Columns.ACTION_DIST_INPUTS][
+            ..., : self.act_dim
+        ]
 
 
 class DeployedPolicy(nn.Module):
     """Observation filter, deterministic policy and action mapping in one module."""
 
-    def __init__(self, policy: nn.Module, obs_filter, action_space, normalize_actions: bool, clip_actions: bool):
+    def __init__(
+        self,
+        policy: nn.Module,
+        obs_filter,
+        action_space,
+        normalize_actions: bool,
+        clip_actions: bool,
+    ):
         super().__init__()
         self.policy = policy
         self.filtered = obs_filter is not None
         mean, std, clip, demean, destd = obs_filter or (np.zeros(1), np.ones(1), None, False, False)
         self.register_buffer("obs_mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32))
-        self.register_buffer("obs_scale", torch.as_tensor(np.asarray(std) + 1e-6, dtype=torch.float32))
+        self.register_buffer(
+            "obs_scale", torch.as_tensor(np.asarray(std) + 1e-6, dtype=torch.float32)
+        )
         self.demean, self.destd = bool(demean), bool(destd)
         self.obs_clip = float(clip) if clip else None
         low = np.asarray(action_space.low, dtype=np.float32)
@@ -120,11 +131,15 @@ def _mean_std_filter_state(runner):
     """(mean, std, clip, demean, destd) of the env runner's MeanStdFilter, or None."""
     from ray.rllib.connectors.env_to_module import MeanStdFilter
 
-    pieces = [c for c in getattr(runner._env_to_module, "connectors", []) if isinstance(c, MeanStdFilter)]
+    pieces = [
+        c for c in getattr(runner._env_to_module, "connectors", []) if isinstance(c, MeanStdFilter)
+    ]
     if not pieces:
         return None
     if len(pieces) > 1:
-        raise UserInputError("the checkpoint's env runner has more than one MeanStdFilter; export supports one.")
+        raise UserInputError(
+            "the checkpoint's env runner has more than one MeanStdFilter; export supports one."
+        )
     piece = pieces[0]
     if piece._filters is None:
         piece._init_new_filters()
@@ -132,10 +147,18 @@ def _mean_std_filter_state(runner):
     stats = flt.running_stats
     if not hasattr(stats, "mean"):
         raise UserInputError("export supports a MeanStdFilter over one Box observation only.")
-    return np.asarray(stats.mean, dtype=np.float64), np.asarray(stats.std, dtype=np.float64), flt.clip, flt.demean, flt.destd
+    return (
+        np.asarray(stats.mean, dtype=np.float64),
+        np.asarray(stats.std, dtype=np.float64),
+        flt.clip,
+        flt.demean,
+        flt.destd,
+    )
 
 
-def deployed_policy(checkpoint: str, aggregation: Optional[str] = None, member: Optional[int] = None):
+def deployed_policy(
+    checkpoint: str, aggregation: Optional[str] = None, member: Optional[int] = None
+):
     """(the DeployedPolicy of ``checkpoint``, its observation dim, the policy's name)."""
     from rllib_depo.tools.evaluation import CheckpointPolicy
 
@@ -147,14 +170,20 @@ def deployed_policy(checkpoint: str, aggregation: Optional[str] = None, member: 
         if loaded.is_depo:
             mode = module.policy_mode
             if mode in ("elite", "median"):
-                chosen = int((module.elite_member if mode == "elite" else module.median_member).item())
+                chosen = int(
+                    (module.elite_member if mode == "elite" else module.median_member).item()
+                )
                 mode = chosen if chosen >= 0 else AVERAGE
             policy = _EnsembleMean(module, AVERAGE if mode == "ensemble" else mode)
         else:
             policy = _GaussianMean(module, int(np.prod(action_space.shape)))
         config = loaded._config
         deployed = DeployedPolicy(
-            policy, _mean_std_filter_state(loaded.runner), action_space, config.normalize_actions, config.clip_actions
+            policy,
+            _mean_std_filter_state(loaded.runner),
+            action_space,
+            config.normalize_actions,
+            config.clip_actions,
         ).eval()
         obs_dim = int(np.prod(loaded.runner.env.single_observation_space.shape))
     finally:
@@ -162,12 +191,16 @@ def deployed_policy(checkpoint: str, aggregation: Optional[str] = None, member: 
     return deployed, obs_dim, name
 
 
-def export(checkpoint: str, out_path: str, aggregation: Optional[str] = None, member: Optional[int] = None) -> str:
+def export(
+    checkpoint: str, out_path: str, aggregation: Optional[str] = None, member: Optional[int] = None
+) -> str:
     """Writes the deployed policy of ``checkpoint`` to ``out_path`` (.onnx, or .pt / .ts for
     TorchScript); returns the exported policy's name."""
     fmt = FORMATS.get(os.path.splitext(out_path)[1].lower())
     if fmt is None:
-        raise UserInputError(f"export path {out_path!r} must end in .onnx (ONNX) or .pt / .ts (TorchScript).")
+        raise UserInputError(
+            f"export path {out_path!r} must end in .onnx (ONNX) or .pt / .ts (TorchScript)."
+        )
     parent = os.path.dirname(os.path.abspath(out_path))
     if not os.path.isdir(parent):
         raise UserInputError(f"export path {out_path!r}: folder {parent} does not exist.")
@@ -175,7 +208,9 @@ def export(checkpoint: str, out_path: str, aggregation: Optional[str] = None, me
         try:
             import onnx  # noqa: F401  (torch's exporter needs it)
         except ImportError:
-            raise UserInputError("ONNX export needs `pip install \"rllib-depo[export]\"` (onnx, onnxruntime).") from None
+            raise UserInputError(
+                'ONNX export needs `pip install "rllib-depo[export]"` (onnx, onnxruntime).'
+            ) from None
     deployed, obs_dim, name = deployed_policy(checkpoint, aggregation, member)
     example = torch.zeros(2, obs_dim)
     with torch.no_grad():

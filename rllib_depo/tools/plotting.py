@@ -136,7 +136,9 @@ def load_runs(result_dirs: Union[str, os.PathLike, Sequence[Union[str, os.PathLi
         result_dirs = [result_dirs]
     result_dirs = list(result_dirs)
     if not result_dirs:
-        raise UserInputError("No result folder given. Pass one or more Tune experiment or trial folders.")
+        raise UserInputError(
+            "No result folder given. Pass one or more Tune experiment or trial folders."
+        )
     trial_dirs: List[str] = []
     for d in result_dirs:
         for t in _find_trial_dirs(os.fspath(d)):
@@ -206,7 +208,12 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
     rows = [by_step[s] for s in steps]
 
     members = sorted(
-        {int(m.group(1)) for r in rows for k in r.get(ENV_RUNNERS) or {} if (m := MEMBER_RETURN_KEY.match(k))}
+        {
+            int(m.group(1))
+            for r in rows
+            for k in r.get(ENV_RUNNERS) or {}
+            if (m := MEMBER_RETURN_KEY.match(k))
+        }
     )
     # Evaluation values only from the iterations that evaluated (RLlib repeats the
     # last evaluation's values in the next iteration's result).
@@ -226,7 +233,10 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
         del series[DIVERSITY], series[SIMILARITY]
     if members:
         per_member = np.array(
-            [[_get(r, ENV_RUNNERS, member_key(k, EPISODE_RETURN_MEAN)) for k in members] for r in rows]
+            [
+                [_get(r, ENV_RUNNERS, member_key(k, EPISODE_RETURN_MEAN)) for k in members]
+                for r in rows
+            ]
         )
         for k, col in zip(members, per_member.T):
             series[member_key(k, "train_return")] = col
@@ -236,7 +246,9 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
         # Mean and best (max) over the members that report on an iteration.
         series[TRAIN_MEMBER_MEAN] = _row_reduce(per_member, np.mean)
         series[TRAIN_MEMBER_BEST] = _row_reduce(per_member, np.max)
-        evaluated_members = np.array([series[member_key(k, "eval_return")] for k in members], dtype=float).T
+        evaluated_members = np.array(
+            [series[member_key(k, "eval_return")] for k in members], dtype=float
+        ).T
         if np.isfinite(evaluated_members).any():
             # The members' own evaluation returns: the same quantity as the ensemble's.
             series[EVAL_MEMBER_MEAN] = _row_reduce(evaluated_members, np.mean)
@@ -266,7 +278,9 @@ def _read_results(path: str) -> List[dict]:
         with open(path) as f:
             lines = [line for line in f.read().splitlines() if line.strip()]
     except (OSError, UnicodeDecodeError) as e:
-        raise UserInputError(f"Cannot read {path!r}: {e}. Check that the file is readable.") from None
+        raise UserInputError(
+            f"Cannot read {path!r}: {e}. Check that the file is readable."
+        ) from None
     results = []
     for i, line in enumerate(lines):
         try:
@@ -279,7 +293,9 @@ def _read_results(path: str) -> List[dict]:
                 "Pass the folders of Tune's result files unchanged."
             ) from None
         if not isinstance(r, dict):
-            raise UserInputError(f"{path!r} line {i + 1} is not a JSON dict; Tune writes one dict per line.")
+            raise UserInputError(
+                f"{path!r} line {i + 1} is not a JSON dict; Tune writes one dict per line."
+            )
         results.append(r)
     if not results:
         raise UserInputError(
@@ -310,7 +326,9 @@ def _algorithm(trial_dir: str, trial_id, params: dict, names: dict) -> str:
     if prefix.isidentifier() and prefix.upper() == prefix:  # "DEPO", "IPPO", "PPO", "APPO"
         return prefix
     if "num_policies" in params:
-        independent = not params.get("use_diversity", True) and not params.get("use_data_sharing", True)
+        independent = not params.get("use_diversity", True) and not params.get(
+            "use_data_sharing", True
+        )
         return "IPPO" if independent else "DEPO"
     return "PPO" if "clip_param" in params else "unknown"
 
@@ -319,7 +337,9 @@ def _trainable_names(exp_dir: str) -> Dict[str, str]:
     """trial_id -> trainable_name from Tune's experiment_state-*.json files."""
     out = {}
     try:
-        files = sorted(f for f in os.listdir(exp_dir) if re.fullmatch(r"experiment_state.*\.json", f))
+        files = sorted(
+            f for f in os.listdir(exp_dir) if re.fullmatch(r"experiment_state.*\.json", f)
+        )
     except OSError:
         return out
     for fname in files:
@@ -379,7 +399,11 @@ _RETURN_STYLES = [
 def _return_series(run: Run) -> List[str]:
     """Panel 1's curves of a run: the ensemble against its members evaluated the same way
     where the members were evaluated, else against their (stochastic) training returns."""
-    members = (EVAL_MEMBER_BEST, EVAL_MEMBER_MEAN) if run.has(EVAL_MEMBER_BEST) else (TRAIN_MEMBER_BEST, TRAIN_MEMBER_MEAN)
+    members = (
+        (EVAL_MEMBER_BEST, EVAL_MEMBER_MEAN)
+        if run.has(EVAL_MEMBER_BEST)
+        else (TRAIN_MEMBER_BEST, TRAIN_MEMBER_MEAN)
+    )
     names = [n for n in (EVAL_ENSEMBLE,) + members if run.has(n)]
     if not names:  # a plain PPO run (or one without per-member returns)
         names = [n for n in (EVAL_RETURN, TRAIN_RETURN) if run.has(n)]
@@ -430,7 +454,9 @@ def plot_results(result_dirs, output, title: Optional[str] = None) -> str:
     run_handles, used_styles = [], []
     for i, run in enumerate(runs):
         c = colors[i % len(colors)]
-        run_handles.append(Line2D([], [], color=c, lw=2, label=f"{run.label} [{len(run.trials)} seed(s)]"))
+        run_handles.append(
+            Line2D([], [], color=c, lw=2, label=f"{run.label} [{len(run.trials)} seed(s)]")
+        )
         for ax, name, _, _ in panels:
             for n in _return_series(run) if name is None else [name]:
                 curve = run.curve(n)
@@ -439,7 +465,14 @@ def plot_results(result_dirs, output, title: Optional[str] = None) -> str:
                 ls, lw, _ = styles.get(n, ("-", 1.5, n))
                 if name is None and n not in used_styles:
                     used_styles.append(n)
-                ax.plot(curve.x, curve.mean, ls, color=c, lw=lw, marker="." if len(curve.x) < 20 else None)
+                ax.plot(
+                    curve.x,
+                    curve.mean,
+                    ls,
+                    color=c,
+                    lw=lw,
+                    marker="." if len(curve.x) < 20 else None,
+                )
                 if curve.num_seeds > 1:
                     ax.fill_between(curve.x, curve.low, curve.high, color=c, alpha=0.18, lw=0)
 
@@ -449,13 +482,17 @@ def plot_results(result_dirs, output, title: Optional[str] = None) -> str:
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         if not ax.lines:
-            key = {None: EPISODE_RETURN_MEAN, DIVERSITY: DIVERSITY_REWARD_MEAN}.get(name, OBJECTIVE_SIMILARITY)
+            key = {None: EPISODE_RETURN_MEAN, DIVERSITY: DIVERSITY_REWARD_MEAN}.get(
+                name, OBJECTIVE_SIMILARITY
+            )
             note = f"no run reports {key}" + ("\n(DEPO runs do)" if name else "")
             ax.text(0.5, 0.5, note, ha="center", va="center", transform=ax.transAxes, color="0.4")
     if used_styles:
         style_legend = axes[0].legend(
             [Line2D([], [], color="k", ls=styles[n][0], lw=styles[n][1]) for n in used_styles],
-            [styles[n][2] for n in used_styles], loc="best", fontsize=8,
+            [styles[n][2] for n in used_styles],
+            loc="best",
+            fontsize=8,
         )
         axes[0].add_artist(style_legend)
     ncol = max(1, min(len(run_handles), 3))

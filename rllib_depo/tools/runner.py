@@ -123,7 +123,11 @@ def run_experiment(
             # The param space is not in Tune's tuner.pkl: without it, a restart (an
             # unreadable experiment state) would run trials with the defaults.
             tuner = tune.Tuner.restore(
-                exp_dir, trainable=exp.run, resume_unfinished=True, resume_errored=True, param_space=param_space
+                exp_dir,
+                trainable=exp.run,
+                resume_unfinished=True,
+                resume_errored=True,
+                param_space=param_space,
             )
         except ValueError as e:
             raise UserInputError(
@@ -142,7 +146,9 @@ def run_experiment(
             verbose=verbose,
             callbacks=[ProgressPrinter()],
             checkpoint_config=tune.CheckpointConfig(
-                checkpoint_frequency=checkpoint_freq, checkpoint_at_end=True, num_to_keep=num_to_keep
+                checkpoint_frequency=checkpoint_freq,
+                checkpoint_at_end=True,
+                num_to_keep=num_to_keep,
             ),
         ),
     )
@@ -170,7 +176,9 @@ def trial_resources(exp: Experiment) -> Optional[Dict[str, float]]:
     return {"CPU": float(need.get("CPU", 0)), "GPU": float(need.get("GPU", 0))}
 
 
-def resource_message(exp: Experiment, need: Dict[str, float], have: Dict[str, float], where: str) -> Optional[str]:
+def resource_message(
+    exp: Experiment, need: Dict[str, float], have: Dict[str, float], where: str
+) -> Optional[str]:
     """Why one trial of ``exp`` cannot start on ``have`` (None when it can), and how to run it smaller."""
     short = [k for k in ("CPU", "GPU") if need.get(k, 0) > have.get(k, 0) + 1e-9]
     if not short:
@@ -185,7 +193,7 @@ def resource_message(exp: Experiment, need: Dict[str, float], have: Dict[str, fl
     has = ", ".join(f"{have.get(k, 0):g} {k}" for k in short)
     return (
         f"{exp.name} needs {asked} per trial ({'; '.join(parts)}) but {where} has {has}: the trial would "
-        "wait PENDING. Run it smaller, e.g. --config '{\"num_env_runners\": 1, \"evaluation_num_env_runners\": 0}' "
+        'wait PENDING. Run it smaller, e.g. --config \'{"num_env_runners": 1, "evaluation_num_env_runners": 0}\' '
         "(the train batch stays the same; sampling takes longer), or give Ray more logical CPUs with "
         "--num-cpus (they are then shared by the processes)."
     )
@@ -211,7 +219,11 @@ def local_resources(num_cpus: Optional[int]) -> Dict[str, float]:
 
 
 def _checkpoint_index(name: str) -> int:
-    return int(name.rsplit("_", 1)[1]) if name.startswith("checkpoint_") and name.rsplit("_", 1)[1].isdigit() else -1
+    return (
+        int(name.rsplit("_", 1)[1])
+        if name.startswith("checkpoint_") and name.rsplit("_", 1)[1].isdigit()
+        else -1
+    )
 
 
 def complete_checkpoints(trial_dir: str) -> List[str]:
@@ -220,7 +232,8 @@ def complete_checkpoints(trial_dir: str) -> List[str]:
     for name in sorted(os.listdir(trial_dir)) if os.path.isdir(trial_dir) else []:
         path = os.path.join(trial_dir, name)
         if _checkpoint_index(name) >= 0 and all(
-            os.path.exists(os.path.join(path, f)) for f in ("rllib_checkpoint.json", "algorithm_state.pkl")
+            os.path.exists(os.path.join(path, f))
+            for f in ("rllib_checkpoint.json", "algorithm_state.pkl")
         ):
             out.append(name)
     return out
@@ -248,7 +261,9 @@ def check_resume_state(exp_dir: str) -> List[str]:
     from ray.tune.experiment.trial import Trial
 
     notes = []
-    states = sorted(f for f in os.listdir(exp_dir) if f.startswith("experiment_state-") and f.endswith(".json"))
+    states = sorted(
+        f for f in os.listdir(exp_dir) if f.startswith("experiment_state-") and f.endswith(".json")
+    )
     state = None
     while states:
         newest = os.path.join(exp_dir, states.pop())
@@ -268,7 +283,11 @@ def check_resume_state(exp_dir: str) -> List[str]:
         notes.append(
             "Tune's experiment state is unreadable (the run was killed while Tune wrote it), so Tune "
             "restarts every trial of this experiment from iteration 1 in new trial folders"
-            + (f"; the checkpoints on disk ({', '.join(saved)}) are kept but not continued from." if saved else ".")
+            + (
+                f"; the checkpoints on disk ({', '.join(saved)}) are kept but not continued from."
+                if saved
+                else "."
+            )
         )
         return notes
     for trial_json, _ in state.get("trial_data", []):
@@ -280,7 +299,11 @@ def check_resume_state(exp_dir: str) -> List[str]:
         known = trial.storage.current_checkpoint_index
         newest = max((_checkpoint_index(c) for c in on_disk.get(name, [])), default=-1)
         if newest > known:
-            start = f"continues from checkpoint_{known:06d}" if known >= 0 else "restarts from iteration 1"
+            start = (
+                f"continues from checkpoint_{known:06d}"
+                if known >= 0
+                else "restarts from iteration 1"
+            )
             notes.append(
                 f"trial {trial.trial_id} {start}: Tune saved its state before checkpoint_{newest:06d} was "
                 "registered (the run was killed right after writing it), and Tune restores only "

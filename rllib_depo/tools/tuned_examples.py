@@ -43,13 +43,27 @@ _TOP_LEVEL_STOP_KEYS = (
     "num_env_steps_sampled_lifetime",
     "num_training_step_calls_per_iteration",
 )
-_RETURN_STATS = ("episode_return_mean", "episode_return_max", "episode_return_min", "episode_len_mean", "episode_len_max", "episode_len_min")
-_ENV_RUNNER_STATS = _RETURN_STATS + ("num_episodes", "num_episodes_lifetime", "num_env_steps_sampled", "num_env_steps_sampled_lifetime")
+_RETURN_STATS = (
+    "episode_return_mean",
+    "episode_return_max",
+    "episode_return_min",
+    "episode_len_mean",
+    "episode_len_max",
+    "episode_len_min",
+)
+_ENV_RUNNER_STATS = _RETURN_STATS + (
+    "num_episodes",
+    "num_episodes_lifetime",
+    "num_env_steps_sampled",
+    "num_env_steps_sampled_lifetime",
+)
 _EVAL_GROUPS = ("env_runners", "ensemble", "median", "elite", "voting")
 _STOP_KEY_PATTERNS = (
     re.compile(r"env_runners/(%s)" % "|".join(_ENV_RUNNER_STATS)),
     re.compile(r"env_runners/member_\d+/(episode_return_mean|num_env_steps_sampled)"),
-    re.compile(r"evaluation/(%s|member_\d+)/(%s)" % ("|".join(_EVAL_GROUPS), "|".join(_RETURN_STATS))),
+    re.compile(
+        r"evaluation/(%s|member_\d+)/(%s)" % ("|".join(_EVAL_GROUPS), "|".join(_RETURN_STATS))
+    ),
     re.compile(r"learners/[^/]+/[A-Za-z0-9_]+"),
     re.compile(r"learners/[^/]+/member_\d+/[A-Za-z0-9_]+"),
 )
@@ -59,7 +73,10 @@ def _example_stop_keys() -> List[str]:
     """Concrete stop keys (member 0 standing for every k) for "did you mean" hints."""
     keys = list(_TOP_LEVEL_STOP_KEYS)
     keys += [f"env_runners/{s}" for s in _ENV_RUNNER_STATS]
-    keys += ["env_runners/member_0/episode_return_mean", "env_runners/member_0/num_env_steps_sampled"]
+    keys += [
+        "env_runners/member_0/episode_return_mean",
+        "env_runners/member_0/num_env_steps_sampled",
+    ]
     keys += [f"evaluation/{g}/{s}" for g in _EVAL_GROUPS + ("member_0",) for s in _RETURN_STATS]
     keys += [
         "learners/default_policy/diversity_reward_mean",
@@ -89,9 +106,13 @@ class Experiment:
 def load_experiments(path: str) -> Dict[str, Dict[str, Any]]:
     """Parse a tuned-example YAML file into ``{name: {env, run, stop, config}}``."""
     if not os.path.exists(path):
-        raise UserInputError(f"tuned-example file {path!r} does not exist. Give the path of a YAML file, e.g. tuned_examples/inverted-pendulum-depo.yaml.")
+        raise UserInputError(
+            f"tuned-example file {path!r} does not exist. Give the path of a YAML file, e.g. tuned_examples/inverted-pendulum-depo.yaml."
+        )
     if os.path.isdir(path):
-        raise UserInputError(f"{path!r} is a directory; give one YAML file (e.g. {os.path.join(path, 'hopper-depo.yaml')}).")
+        raise UserInputError(
+            f"{path!r} is a directory; give one YAML file (e.g. {os.path.join(path, 'hopper-depo.yaml')})."
+        )
     try:
         with open(path) as f:
             data = yaml.safe_load(f)
@@ -107,7 +128,9 @@ def load_experiments(path: str) -> Dict[str, Dict[str, Any]]:
         )
     for name, spec in data.items():
         if not isinstance(spec, dict):
-            raise UserInputError(f"{path}: experiment {name!r} must be a mapping with keys {EXPERIMENT_KEYS}; got {spec!r}.")
+            raise UserInputError(
+                f"{path}: experiment {name!r} must be a mapping with keys {EXPERIMENT_KEYS}; got {spec!r}."
+            )
         for key in spec:
             if key not in EXPERIMENT_KEYS:
                 raise UserInputError(
@@ -115,7 +138,9 @@ def load_experiments(path: str) -> Dict[str, Dict[str, Any]]:
                     f"{EXPERIMENT_KEYS}.{did_you_mean(str(key), EXPERIMENT_KEYS)}"
                 )
         if "run" not in spec:
-            raise UserInputError(f"{path}: experiment {name!r} needs `run:` (the trainable, e.g. DEPO, IPPO or PPO).")
+            raise UserInputError(
+                f"{path}: experiment {name!r} needs `run:` (the trainable, e.g. DEPO, IPPO or PPO)."
+            )
         for key in ("stop", "config"):
             if spec.get(key) is not None and not isinstance(spec[key], dict):
                 raise UserInputError(f"{path}: {name}.{key} must be a mapping; got {spec[key]!r}.")
@@ -134,7 +159,9 @@ def parse_json_option(text: Optional[str], option: str) -> Dict[str, Any]:
         except yaml.YAMLError as e:
             raise UserInputError(f"{option} {text!r} is neither JSON nor YAML: {e}") from None
     if not isinstance(value, dict):
-        raise UserInputError(f"{option} must be a JSON object such as '{{\"training_iteration\": 5}}'; got {text!r}.")
+        raise UserInputError(
+            f"{option} must be a JSON object such as '{{\"training_iteration\": 5}}'; got {text!r}."
+        )
     return value
 
 
@@ -161,7 +188,9 @@ def resolve_trainable(name: str, source: str = "<command line>"):
     import rllib_depo  # noqa: F401  (registers "DEPO" and "IPPO" with Tune)
 
     if not isinstance(name, str):
-        raise UserInputError(f"{source}: `run: {name!r}` must be the name of a registered trainable (DEPO, IPPO, PPO, ...).")
+        raise UserInputError(
+            f"{source}: `run: {name!r}` must be the name of a registered trainable (DEPO, IPPO, PPO, ...)."
+        )
     if _global_registry.contains(TRAINABLE_CLASS, name):
         return get_trainable_cls(name)
     if name in ALGORITHMS:
@@ -177,7 +206,9 @@ def _check_config_keys(config: Dict[str, Any], config_cls, where: str) -> None:
     for key, value in config.items():
         problem = unknown_key_message(str(key), config_cls, where)
         if problem or str(key).startswith("_"):
-            raise UserInputError(problem or f"{where}: config key {key!r} is private to RLlib; leave it out.")
+            raise UserInputError(
+                problem or f"{where}: config key {key!r} is private to RLlib; leave it out."
+            )
         if key == "evaluation_config" and isinstance(value, dict):
             _check_config_keys(value, config_cls, f"{where} (evaluation_config)")
 
@@ -189,7 +220,9 @@ def check_stop_keys(stop: Dict[str, Any], where: str) -> None:
                 f"{where}: stop key 'timesteps_total' is not reported by RLlib 2.61's new API "
                 "stack; use 'num_env_steps_sampled_lifetime'."
             )
-        if key not in _TOP_LEVEL_STOP_KEYS and not any(p.fullmatch(key) for p in _STOP_KEY_PATTERNS):
+        if key not in _TOP_LEVEL_STOP_KEYS and not any(
+            p.fullmatch(key) for p in _STOP_KEY_PATTERNS
+        ):
             raise UserInputError(
                 f"{where}: unknown stop key {key!r}.{did_you_mean(key, _example_stop_keys())} Tune "
                 "would only warn and train until another criterion stops it. Valid keys are result "
@@ -203,7 +236,11 @@ def check_stop_keys(stop: Dict[str, Any], where: str) -> None:
 def first_variant(value):
     """A concrete config with every ``grid_search`` replaced by its first value, for checks."""
     if isinstance(value, dict):
-        if set(value) == {"grid_search"} and isinstance(value["grid_search"], list) and value["grid_search"]:
+        if (
+            set(value) == {"grid_search"}
+            and isinstance(value["grid_search"], list)
+            and value["grid_search"]
+        ):
             return first_variant(value["grid_search"][0])
         return {k: first_variant(v) for k, v in value.items()}
     return value
@@ -214,7 +251,11 @@ def deep_merge(base: Dict[str, Any], overrides: Dict[str, Any]) -> Dict[str, Any
     key by key, as RLlib's old ``rllib train --config`` did."""
     out = dict(base)
     for key, value in overrides.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict) and set(value) != {"grid_search"}:
+        if (
+            isinstance(value, dict)
+            and isinstance(out.get(key), dict)
+            and set(value) != {"grid_search"}
+        ):
             out[key] = deep_merge(out[key], value)
         else:
             out[key] = value
@@ -277,8 +318,14 @@ def prepare(
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             raise UserInputError(f"{source}: {name}: {e}") from None
     return Experiment(
-        name=name, run=spec["run"], env=env, stop=stop, config=to_attribute_names(config),
-        source=source, trainable=trainable, num_samples=samples,
+        name=name,
+        run=spec["run"],
+        env=env,
+        stop=stop,
+        config=to_attribute_names(config),
+        source=source,
+        trainable=trainable,
+        num_samples=samples,
     )
 
 
@@ -296,14 +343,14 @@ def check_env_exists(env) -> None:
                 gym.spec(name)
             except ImportError as e:
                 raise UserInputError(
-                    f"env {env!r}: cannot import module {module!r} ({e}); gymnasium's \"module:EnvId\" "
+                    f'env {env!r}: cannot import module {module!r} ({e}); gymnasium\'s "module:EnvId" '
                     "ids need that module on the Python path."
                 ) from None
             except gym.error.Error as e:
                 ids = list(gym.envs.registry)
                 raise UserInputError(
                     f"env {env!r} does not exist: {e}.{did_you_mean(env, ids)} Use a gymnasium id "
-                    "(MuJoCo tasks: `pip install \"gymnasium[mujoco]\"`, ids like Hopper-v5) or register "
+                    '(MuJoCo tasks: `pip install "gymnasium[mujoco]"`, ids like Hopper-v5) or register '
                     "the env with ray.tune.register_env."
                 ) from None
 
@@ -323,5 +370,3 @@ def preflight_env(algo_cls, config) -> None:
 
 
 # ---- running ------------------------------------------------------------------
-
-

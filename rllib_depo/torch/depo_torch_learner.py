@@ -183,7 +183,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         self._compute_off_policyness(batch)
         with self._autocast():
             fwd_out = {
-                mid: self.module[mid].unwrapped().forward_train(mbatch) for mid, mbatch in batch.items()
+                mid: self.module[mid].unwrapped().forward_train(mbatch)
+                for mid, mbatch in batch.items()
             }
             loss_per_module = self.compute_losses(fwd_out=fwd_out, batch=batch)
         gradients = self.compute_gradients(loss_per_module)
@@ -211,8 +212,10 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         means = fwd_out[MEANS].float()  # (K, B, A)
         log_std = fwd_out[LOG_STD].float()[:, None, :]  # (K, 1, A)
         actions = batch[Columns.ACTIONS].float()
-        mask = batch[Columns.LOSS_MASK].float() if Columns.LOSS_MASK in batch else torch.ones_like(
-            batch[Columns.ACTION_LOGP]
+        mask = (
+            batch[Columns.LOSS_MASK].float()
+            if Columns.LOSS_MASK in batch
+            else torch.ones_like(batch[Columns.ACTION_LOGP])
         )
         behaviour = batch[MEMBER_INDEX_COLUMN].long()
         # (K, B) weight of row b in member k's actor and DVN losses: the whole
@@ -220,7 +223,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         # bootstrap subset ("w/ Mask").
         weights = mask[None].expand(K, -1)
         if not config.use_data_sharing:
-            weights = weights * (behaviour[None] == torch.arange(K, device=mask.device)[:, None]).float()
+            weights = (
+                weights * (behaviour[None] == torch.arange(K, device=mask.device)[:, None]).float()
+            )
         if BOOTSTRAP_MASK in batch:
             weights = weights * batch[BOOTSTRAP_MASK].float().transpose(0, 1)
         num_valid = weights.sum(dim=-1).clamp_min(1.0)
@@ -248,7 +253,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             ref_log_std = batch[OLD_LOG_STD].float().transpose(0, 1)
         else:
             # The paper's KL(pi_i || pi_k) to each row's behaviour member (Eqs. 12-14).
-            ref_mean, ref_log_std = (x[None] for x in batch[Columns.ACTION_DIST_INPUTS].float().chunk(2, dim=-1))
+            ref_mean, ref_log_std = (
+                x[None] for x in batch[Columns.ACTION_DIST_INPUTS].float().chunk(2, dim=-1)
+            )
         kl = masked_mean(objectives.gaussian_kl(ref_mean, ref_log_std, means, log_std))
         entropy = objectives.gaussian_entropy(fwd_out[LOG_STD].float())
         entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
@@ -268,9 +275,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             values = module.critic_values(obs[idx]).float()  # (K, M)
             vf_err = (values - batch[Postprocessing.VALUE_TARGETS][idx]).pow(2)
             own_mask = valid.float() * mask[idx]
-            vf_loss = (torch.clamp(vf_err, 0, config.vf_clip_param) * own_mask).sum(-1) / own_mask.sum(
+            vf_loss = (torch.clamp(vf_err, 0, config.vf_clip_param) * own_mask).sum(
                 -1
-            ).clamp_min(1.0)
+            ) / own_mask.sum(-1).clamp_min(1.0)
         total = total + config.vf_loss_coeff * vf_loss
 
         zeros = torch.zeros(K, device=means.device)
@@ -280,10 +287,14 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             div_loss = -masked_mean(surrogate(ratio, div_adv, config.clip_param))
             div_reward_mean = masked_mean(batch[DIV_REWARDS].float().transpose(0, 1))
             if config.use_dvn:
-                dvn_err = (fwd_out[DVN_VALUES].float() - batch[DIV_VALUE_TARGETS].float().transpose(0, 1)).pow(2)
+                dvn_err = (
+                    fwd_out[DVN_VALUES].float() - batch[DIV_VALUE_TARGETS].float().transpose(0, 1)
+                ).pow(2)
                 dvn_loss = masked_mean(dvn_err)
                 total = total + dvn_loss
-        self._depo_minibatch[module_id] = _Minibatch(div_loss=div_loss.sum() if config.use_diversity else None)
+        self._depo_minibatch[module_id] = _Minibatch(
+            div_loss=div_loss.sum() if config.use_diversity else None
+        )
 
         stats = {
             TASK_LOSS: task_loss,
@@ -323,25 +334,37 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             div_loss = handoff.div_loss
             # Two backward passes for all K members: g_d, then g_t (+ critic, DVN).
             div_grads = (
-                torch.autograd.grad(div_loss, actor, retain_graph=True) if div_loss is not None else None
+                torch.autograd.grad(div_loss, actor, retain_graph=True)
+                if div_loss is not None
+                else None
             )
             task_grads = torch.autograd.grad(task_loss, actor + others)
 
             # Flatten per member: (K, P_actor), (K, P_actor), (K, P_others).
             flat_t = torch.cat([g.reshape(K, -1) for g in task_grads[: len(actor)]], dim=1)
-            flat_o = torch.cat([g.reshape(K, -1) for g in task_grads[len(actor):]], dim=1)
-            flat_d = torch.cat([g.reshape(K, -1) for g in div_grads], dim=1) if div_grads is not None else None
+            flat_o = torch.cat([g.reshape(K, -1) for g in task_grads[len(actor) :]], dim=1)
+            flat_d = (
+                torch.cat([g.reshape(K, -1) for g in div_grads], dim=1)
+                if div_grads is not None
+                else None
+            )
             if self._is_distributed():
                 # Fusion is non-linear: average g_t and g_d across learners first.
                 pieces = [p for p in (flat_t, flat_o, flat_d) if p is not None]
                 sizes = [p.shape[1] for p in pieces]
-                pieces = list(torch.split(self._average_across_learners(torch.cat(pieces, dim=1)), sizes, dim=1))
+                pieces = list(
+                    torch.split(
+                        self._average_across_learners(torch.cat(pieces, dim=1)), sizes, dim=1
+                    )
+                )
                 flat_t, flat_o = pieces[0], pieces[1]
                 flat_d = pieces[2] if flat_d is not None else None
             # One finiteness check from per-member norms (a norm is finite iff every
             # entry is, barring overflow past 3e38, which is skipped as well).
             norm_o = flat_o.norm(dim=1)
-            norms = [flat_t.norm(dim=1), norm_o] + ([flat_d.norm(dim=1)] if flat_d is not None else [])
+            norms = [flat_t.norm(dim=1), norm_o] + (
+                [flat_d.norm(dim=1)] if flat_d is not None else []
+            )
             bad = self._check_finite(module_id, torch.stack(norms), flat_t, flat_o, flat_d)
             handoff.skip = bad
             if bad is not None:
@@ -364,7 +387,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 fused = flat_t
                 similarity = None
             if similarity is not None:
-                self._depo_iteration.setdefault(module_id, _Iteration()).add({OBJECTIVE_SIMILARITY: similarity})
+                self._depo_iteration.setdefault(module_id, _Iteration()).add(
+                    {OBJECTIVE_SIMILARITY: similarity}
+                )
 
             # Unclipped per-parameter gradients (clipped in postprocess_gradients_for_module).
             for flat, group in ((fused, actor), (flat_o, others)):
@@ -372,7 +397,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 for p in group:
                     n = p[0].numel()
                     # A new contiguous tensor: a strided view is read as flat memory by fused Adam.
-                    grads[self.get_param_ref(p)] = flat[:, offset: offset + n].reshape(p.shape).contiguous()
+                    grads[self.get_param_ref(p)] = (
+                        flat[:, offset : offset + n].reshape(p.shape).contiguous()
+                    )
                     offset += n
         return grads
 
@@ -382,7 +409,11 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         return torch.clamp(max_norm / (norm + 1e-6), max=1.0).unsqueeze(1)
 
     def _is_distributed(self) -> bool:
-        return self.config.num_learners > 1 and torch.distributed.is_available() and torch.distributed.is_initialized()
+        return (
+            self.config.num_learners > 1
+            and torch.distributed.is_available()
+            and torch.distributed.is_initialized()
+        )
 
     def _check_finite(self, module_id, norms, flat_t, flat_o, flat_d):
         """The members whose gradients are not finite (a ``(K,)`` bool tensor), or None.
@@ -398,10 +429,16 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         for k in torch.nonzero(bad).flatten().tolist():
             names = [
                 name
-                for name, g in (("task gradient", flat_t), ("diversity gradient", flat_d), ("critic/DVN gradient", flat_o))
+                for name, g in (
+                    ("task gradient", flat_t),
+                    ("diversity gradient", flat_d),
+                    ("critic/DVN gradient", flat_o),
+                )
                 if g is not None and not bool(torch.isfinite(g[k]).all())
             ]
-            parts.append(f"member {k}: non-finite {', '.join(names) or 'gradient norm (overflow past 3e38)'}")
+            parts.append(
+                f"member {k}: non-finite {', '.join(names) or 'gradient norm (overflow past 3e38)'}"
+            )
         logger.warning(
             f"DEPO skipped a minibatch step of module {module_id!r} for {'; '.join(parts)}. Their "
             "weights and optimizer state were left unchanged; the other members stepped. Check "
@@ -437,7 +474,12 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                     (t, t[bad].clone())
                     for group in optimizer.param_groups
                     for p in group["params"]
-                    for t in [p] + [v for v in optimizer.state.get(p, {}).values() if torch.is_tensor(v) and v.dim() > 0]
+                    for t in [p]
+                    + [
+                        v
+                        for v in optimizer.state.get(p, {}).values()
+                        if torch.is_tensor(v) and v.dim() > 0
+                    ]
                 ]
                 optimizer.step()
                 with torch.no_grad():
@@ -445,7 +487,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                         t[bad] = old
             if bad is not None:
                 iteration = self._depo_iteration.setdefault(module_id, _Iteration())
-                iteration.skipped = bad.long() + (iteration.skipped if iteration.skipped is not None else 0)
+                iteration.skipped = bad.long() + (
+                    iteration.skipped if iteration.skipped is not None else 0
+                )
 
     def _ensure_lr_schedulers(self, module_id, optimizer_name, optimizer) -> None:
         """RLlib's `TorchLearner.apply_gradients` creates the user's LR schedulers on the
@@ -457,7 +501,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         classes = self._lr_scheduler_classes
         if isinstance(classes, dict):
             classes = classes[module_id]
-        self._lr_schedulers.setdefault(module_id, {})[optimizer_name] = [c(optimizer) for c in classes]
+        self._lr_schedulers.setdefault(module_id, {})[optimizer_name] = [
+            c(optimizer) for c in classes
+        ]
 
     @override(TorchLearner)
     def postprocess_gradients_for_module(self, *, module_id, config=None, module_gradients_dict):
@@ -506,7 +552,9 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         factor = torch.where(
             kl > 2.0 * config.kl_target,
             torch.full_like(coeffs, 1.5),
-            torch.where(kl < 0.5 * config.kl_target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)),
+            torch.where(
+                kl < 0.5 * config.kl_target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)
+            ),
         )
         coeffs.data *= factor
 
@@ -526,10 +574,18 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 self._update_module_kl_coeff(module_id=module_id, config=config, kl_loss=values[KL])
             # Delayed-update targets, Eq. 21, once per iteration.
             if config.use_diversity and config.use_delayed_update:
-                objectives.polyak_update(module.target_actor.parameters(), module.actor.parameters(), config.tau)
+                objectives.polyak_update(
+                    module.target_actor.parameters(), module.actor.parameters(), config.tau
+                )
             # What this run does not compute is not logged: a 0 would read as a
             # measurement in results and plots.
-            unmeasured = set(DIVERSITY_METRICS) if not config.use_diversity else set() if config.use_dvn else {DVN_LOSS}
+            unmeasured = (
+                set(DIVERSITY_METRICS)
+                if not config.use_diversity
+                else set()
+                if config.use_dvn
+                else {DVN_LOSS}
+            )
             logged = {}
             for name in LEARNER_METRICS:
                 if name in unmeasured or name not in values:
@@ -544,7 +600,11 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             for name in means_over_members:
                 logged[name] = float(np.mean(values[name]))
             # Minibatch steps each member skipped this iteration (non-finite gradients).
-            skipped = iteration.skipped.tolist() if iteration.skipped is not None else [0] * module.num_policies
+            skipped = (
+                iteration.skipped.tolist()
+                if iteration.skipped is not None
+                else [0] * module.num_policies
+            )
             for k, n in enumerate(skipped):
                 logged[member_key(k, SKIPPED_UPDATES)] = int(n)
             logged[SKIPPED_UPDATES] = int(sum(skipped))

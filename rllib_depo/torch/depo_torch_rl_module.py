@@ -85,7 +85,9 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
 
         # Actor: Gaussian mean net + state-independent log-std per member.
         self.actor = EnsembleMLP(k, obs_dim, hiddens, act_dim, activation)
-        self.log_std = nn.Parameter(torch.full((k, act_dim), float(cfg.get("initial_log_std", 0.0))))
+        self.log_std = nn.Parameter(
+            torch.full((k, act_dim), float(cfg.get("initial_log_std", 0.0)))
+        )
         # Critic k estimates v_{pi_k} (Eq. 2); kept on env runners for Voting.
         self.critic = EnsembleMLP(k, obs_dim, hiddens, 1, activation)
         # Learner only: Diversity Value Network (Sec. 3.5) and delayed-update
@@ -104,8 +106,12 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         # and Eq. 6 use means clipped to them. Not part of the state (derived).
         self.bounded_diversity = bool(cfg.get("bounded_diversity", False))
         low, high = action_bounds(self.action_space, bool(cfg.get("normalize_actions", True)))
-        self.register_buffer("action_low", torch.as_tensor(low, dtype=torch.float32), persistent=False)
-        self.register_buffer("action_high", torch.as_tensor(high, dtype=torch.float32), persistent=False)
+        self.register_buffer(
+            "action_low", torch.as_tensor(low, dtype=torch.float32), persistent=False
+        )
+        self.register_buffer(
+            "action_high", torch.as_tensor(high, dtype=torch.float32), persistent=False
+        )
         self.aggregation = cfg.get("aggregation", "average")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation={self.aggregation!r} is not one of {AGGREGATIONS}.")
@@ -128,7 +134,9 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
                 f"policy mode {mode!r} is not None, one of {(ENSEMBLE_EVAL,) + AGGREGATIONS} or a member index."
             )
         if is_member and not 0 <= int(mode) < self.num_policies:
-            raise ValueError(f"policy mode {mode!r}: member index must lie in [0, {self.num_policies}).")
+            raise ValueError(
+                f"policy mode {mode!r}: member index must lie in [0, {self.num_policies})."
+            )
         self.policy_mode = int(mode) if is_member else mode
 
     def set_selected_members(self, elite: int, median: int) -> None:
@@ -236,7 +244,9 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
 
     @override(RLModule)
     def _forward(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
-        return self._act_any(batch[Columns.OBS], self.aggregation if self.policy_mode is None else self.policy_mode)
+        return self._act_any(
+            batch[Columns.OBS], self.aggregation if self.policy_mode is None else self.policy_mode
+        )
 
     @override(RLModule)
     def _forward_train(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
@@ -251,7 +261,9 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
     # ---- ValueFunctionAPI -----------------------------------------------------
 
     @override(ValueFunctionAPI)
-    def compute_values(self, batch: Dict[str, Any], embeddings: Optional[Any] = None) -> torch.Tensor:
+    def compute_values(
+        self, batch: Dict[str, Any], embeddings: Optional[Any] = None
+    ) -> torch.Tensor:
         """Behaviour-critic values: row i valued by the critic of the member that
         collected it (``MEMBER_INDEX_COLUMN``); without that column, the mean of
         all critics."""
