@@ -37,6 +37,33 @@ def spawn(cmd, **env):
     )
 
 
+def run_group(cmd, timeout, env=None, cwd=REPO):
+    """Runs ``cmd`` in its own process group and returns (exit code, stdout, stderr).
+
+    Past ``timeout`` the whole group (the process and its Ray) is killed, not only the
+    direct child as ``subprocess.run(timeout=...)`` does, and the test fails with the
+    output so far.
+    """
+    proc = subprocess.Popen(
+        cmd,
+        env=env if env is not None else child_env(),
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        pytest.fail(
+            f"{cmd[:4]}... ran past {timeout} s and was killed:\n{out[-3000:]}\n{err[-3000:]}"
+        )
+    return proc.returncode, out, err
+
+
 def checkpoint_dirs(exp_dir):
     """Every checkpoint_* folder below a Tune experiment folder."""
     found = []

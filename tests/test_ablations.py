@@ -248,12 +248,9 @@ def test_without_diversity_only_the_task_gradient_trains_the_actor():
     module = module_of(learner)
     params = list(module.actor.parameters()) + [module.log_std]
     ref = torch.autograd.grad(task, params, retain_graph=True)
-    grads = learner.compute_gradients({DEFAULT_MODULE_ID: task})
-    for p, g in zip(params, ref):  # the task gradient, up to per-member clipping
-        cos = torch.nn.functional.cosine_similarity(
-            grads[p].reshape(K, -1), g.reshape(K, -1), dim=1
-        )
-        assert torch.all(cos > 0.9999)
+    grads = learner.compute_gradients({DEFAULT_MODULE_ID: task})  # before clipping
+    for p, g in zip(params, ref):  # exactly the task gradient, length included
+        torch.testing.assert_close(grads[p], g, rtol=1e-5, atol=1e-9)
 
 
 @pytest.mark.parametrize(

@@ -10,7 +10,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import checkpoint_dirs, child_env, kill_after_checkpoints
+from conftest import checkpoint_dirs, kill_after_checkpoints, run_group
 
 from rllib_depo.tools.cli import EXIT_USAGE, main
 
@@ -31,15 +31,7 @@ TABLE6 = {
 
 def run_cli(*args, timeout=600):
     """The CLI as a user runs it: a new process, its exit code, stdout and stderr."""
-    p = subprocess.run(
-        [sys.executable, "-m", "rllib_depo", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=child_env(),
-        cwd=ROOT,
-    )
-    return p.returncode, p.stdout, p.stderr
+    return run_group([sys.executable, "-m", "rllib_depo", *args], timeout)
 
 
 def test_there_is_a_depo_ppo_and_ippo_file_per_paper_env():
@@ -568,10 +560,8 @@ def test_rllib_is_a_second_name_for_the_command(capsys):
 
     script = shutil.which("rllib")
     if script:  # installed with the package (pip install .)
-        p = subprocess.run(
-            [script, "keys", "IPPO"], capture_output=True, text=True, timeout=300, env=child_env()
-        )
-        assert p.returncode == 0 and "num_policies: 5" in p.stdout, p.stderr[-2000:]
+        code, out, err = run_group([script, "keys", "IPPO"], 300)
+        assert code == 0 and "num_policies: 5" in out, err[-2000:]
 
 
 def test_keys_lists_every_setting_once_with_its_default():

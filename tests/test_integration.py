@@ -155,6 +155,38 @@ def test_checkpoint_round_trip_restores_everything(ray_session, tmp_path):
         restored.stop()
 
 
+def test_checkpoint_keeps_fusion_beta_history_and_the_chosen_members(ray_session, tmp_path):
+    """State with real content: the adaptive fusion's beta and diversity history, and the
+    elite / median members chosen by an evaluation, through a DEPO checkpoint."""
+    from rllib_depo.names import FUSION_STATE_KEY
+
+    config = hopper_config(0).training(fusion="adaptive_bisector", fusion_beta=0.3, beta_window=5)
+    algo = config.build_algo()
+    try:
+        for _ in range(3):
+            algo.train()
+        chosen = algo.set_selected_members([5.0, 9.0, 1.0])
+        state = learner_state(algo)
+        fusion = state[FUSION_STATE_KEY][DEFAULT_MODULE_ID]
+        assert len(fusion["diversity_history"]) == 3 and not np.allclose(fusion["beta"], 0.3)
+        algo.save_to_path(str(tmp_path))
+    finally:
+        algo.stop()
+    restored = DEPO.from_checkpoint(str(tmp_path))
+    try:
+        again = learner_state(restored)[FUSION_STATE_KEY][DEFAULT_MODULE_ID]
+        np.testing.assert_array_equal(again["beta"], fusion["beta"])
+        for a, b in zip(again["diversity_history"], fusion["diversity_history"], strict=True):
+            np.testing.assert_array_equal(a, b)
+        module = restored.get_module()
+        assert chosen == {"elite": 1, "median": 0}
+        assert (int(module.elite_member), int(module.median_member)) == (1, 0)
+        runner_module = unwrap_module(restored.env_runner.module)
+        assert (int(runner_module.elite_member), int(runner_module.median_member)) == (1, 0)
+    finally:
+        restored.stop()
+
+
 def test_tune_knows_depo_by_name_and_by_class(ray_session, tmp_path):
     from ray import tune
 
@@ -217,6 +249,7 @@ def test_two_learners_average_gradients_before_fusion_and_stay_identical(ray_ses
         .learners(num_learners=2)
         .build_learner_group(env=gym.make("Hopper-v5"))
     )
+    initial = convert_to_numpy(local.module[DEFAULT_MODULE_ID].unwrapped().get_state())
     try:
         group.set_state({"learner": local.get_state()})
         # One learner on D u D' versus two learners on D and D' (one minibatch each).
@@ -252,9 +285,21 @@ def test_two_learners_average_gradients_before_fusion_and_stay_identical(ray_ses
     assert len(numeric) > 10
     for x, y in numeric:
         np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-9)
+    # Adam's first step moves each weight by lr * g / (|g| + eps), about lr * sign(g),
+    # whatever |g| is: the steps must agree entry by entry (a step taken with one
+    # learner's gradient alone, or with fusion before averaging, flips the sign of a
+    # good share of them, a 2 * lr difference). Entries whose gradient is ~0 may
+    # differ by float noise.
+    lr = config.lr
+    agree = total = 0
     for key in ref_weights:
-        if not key.startswith("target_actor"):
-            np.testing.assert_allclose(w0[key], ref_weights[key], rtol=0, atol=2.5e-4, err_msg=key)
+        if key.startswith("target_actor") or key in ("elite_member", "median_member"):
+            continue
+        step_two, step_one = w0[key] - initial[key], ref_weights[key] - initial[key]
+        assert np.abs(step_one).max() > 0.5 * lr, key  # the reference moved
+        agree += int((np.abs(step_two - step_one) < 0.05 * lr).sum())
+        total += step_one.size
+    assert agree >= 0.995 * total, (agree, total)
 
 
 def test_elite_and_median_come_from_member_returns_everywhere(ray_session):

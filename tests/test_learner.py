@@ -217,14 +217,22 @@ def test_actor_gradient_is_the_eq20_fusion_of_task_and_diversity_gradients(setup
         .double()
         .numpy()
     )
-    grads = learner.postprocess_gradients(learner.compute_gradients({DEFAULT_MODULE_ID: task}))
-    fused = torch.cat([grads[p].reshape(3, -1) for p in actor], 1).double().numpy()
+    # Unclipped (compute_gradients): Eq. 20 exactly, length included.
+    raw = learner.compute_gradients({DEFAULT_MODULE_ID: task})
+    fused = torch.cat([raw[p].reshape(3, -1) for p in actor], 1).double().numpy()
     for k in range(3):
         ref = _numpy_fuse(g_t[k], g_d[k])
-        cos = fused[k] @ ref / (np.linalg.norm(fused[k]) * np.linalg.norm(ref))
-        assert cos > 0.9999, (k, cos)  # same direction; length may be clipped
-        assert np.linalg.norm(fused[k]) <= np.linalg.norm(ref) * (1 + 1e-4)
+        np.testing.assert_allclose(fused[k], ref, rtol=1e-4, atol=1e-9 * np.abs(ref).max())
         assert fused[k] @ g_t[k] >= 0 and fused[k] @ g_d[k] >= 0
+    # Clipped (postprocess_gradients): the same direction, scaled by each member's own
+    # factor min(1, grad_clip / ||member k's whole gradient||).
+    others = list(module.critic.parameters()) + list(module.dvn.parameters())
+    clipped = learner.postprocess_gradients(dict(raw))
+    for k in range(3):
+        whole = np.sqrt(sum(float(raw[p][k].double().pow(2).sum()) for p in actor + others))
+        factor = min(1.0, cfg.grad_clip / (whole + 1e-6))
+        got = torch.cat([clipped[p][k].reshape(-1) for p in actor]).double().numpy()
+        np.testing.assert_allclose(got, fused[k] * factor, rtol=1e-5, atol=1e-12)
 
 
 def test_identical_members_stay_identical_through_updates():

@@ -518,11 +518,37 @@ def test_two_learners_stay_identical_and_env_runner_follows_over_iterations(ray_
             for key in w0:
                 np.testing.assert_array_equal(w0[key], w1[key], err_msg=f"iteration {it}: {key}")
             assert_runner_has(convert_to_numpy(algo.env_runner.module.get_state()), w0)
+            # The KL coefficients agree too (adapted from learner-averaged KLs) ...
+            coeffs = [
+                r.get()
+                for r in algo.learner_group.foreach_learner(
+                    lambda l: convert_to_numpy(l.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID])
+                )
+            ]
+            np.testing.assert_array_equal(
+                coeffs[0], coeffs[1], err_msg=f"iteration {it}: KL coefficients"
+            )
             if previous is not None:  # the learners did learn
                 assert any(not np.array_equal(previous[k], w0[k]) for k in w0)
             previous = w0
+        assert not np.allclose(coeffs[0], config.kl_coeff)  # ... and they moved
+        # ... and both learners get them back from a checkpoint.
+        path = algo.save_to_path()
     finally:
         algo.stop()
+    restored = config.build_algo()
+    try:
+        restored.restore_from_path(path)
+        again = [
+            r.get()
+            for r in restored.learner_group.foreach_learner(
+                lambda l: convert_to_numpy(l.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID])
+            )
+        ]
+        for c in again:
+            np.testing.assert_array_equal(c, coeffs[0])
+    finally:
+        restored.stop()
 
 
 # ---- 6. Bad inputs, rejected before any work -----------------------------------

@@ -8,12 +8,12 @@ and the in-progress episodes must come back along with the learner.
 
 import os
 import pickle
-import subprocess
 import sys
 import textwrap
 
 import numpy as np
 import pytest
+from conftest import run_group
 from ray.rllib.core import DEFAULT_MODULE_ID
 
 pytestmark = pytest.mark.slow
@@ -135,16 +135,12 @@ def run_worker(tmp_path, mode, name, num_env_runners, disable_resume=False):
     env["PYTHONPATH"] = repo + os.pathsep + env.get("PYTHONPATH", "")
     if disable_resume:
         env["DEPO_TEST_DISABLE_RESUME"] = "1"
-    proc = subprocess.run(
-        [sys.executable, str(script), mode, str(out), str(tmp_path / "checkpoint")],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
+    code, stdout, stderr = run_group(
+        [sys.executable, str(script), mode, str(out), str(tmp_path / "checkpoint")], 600, env=env
     )
-    assert proc.returncode == 0, f"{mode} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    assert code == 0, f"{mode} failed:\n{stdout[-3000:]}\n{stderr[-6000:]}"
     with open(out, "rb") as f:
-        return pickle.load(f), proc.stderr
+        return pickle.load(f), stderr
 
 
 TIME_METRICS = ("timer", "throughput", "time", "_s/", "duration")
