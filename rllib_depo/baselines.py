@@ -4,6 +4,7 @@ from ray.rllib.algorithms.ppo import PPOConfig
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
 from rllib_depo.depo import DEPOConfig
+from rllib_depo.names import DEFAULT_ACTIVATION, DEFAULT_HIDDENS
 from rllib_depo.observation_filter import install_mean_std_filter
 
 # PPO settings copied from the DEPO config (PPO's own meaning of each is the same).
@@ -54,8 +55,8 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
     ppo.training(**{name: getattr(depo_config, name) for name in _SHARED_TRAINING})
     ppo.rl_module(
         model_config=DefaultModelConfig(
-            fcnet_hiddens=list(model.get("fcnet_hiddens", [256, 256])),
-            fcnet_activation=model.get("fcnet_activation", "relu"),
+            fcnet_hiddens=list(model.get("fcnet_hiddens", DEFAULT_HIDDENS)),
+            fcnet_activation=model.get("fcnet_activation", DEFAULT_ACTIVATION),
             free_log_std=True,
             vf_share_layers=False,
         )

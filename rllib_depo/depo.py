@@ -43,7 +43,9 @@ from typing_extensions import Self
 from rllib_depo.callbacks import log_member_episode_return, log_member_steps, unwrap_module
 from rllib_depo.names import (
     AGGREGATIONS,
+    DEFAULT_ACTIVATION,
     DEFAULT_EVALUATION_POLICIES,
+    DEFAULT_HIDDENS,
     ENSEMBLE_EVAL,
     EPISODE_RETURN_MEAN,
     EVAL_AGGREGATIONS,
@@ -59,6 +61,33 @@ from rllib_depo.spaces import probe_module_spaces
 
 logger = logging.getLogger(__name__)
 
+
+# The paper's settings (Tables 6 and 7, Hopper column where they differ per env, and
+# its mechanisms as Secs. 3.4-3.5 and Eqs. 12-14, 19-21 have them): `DEPOConfig.paper()`.
+PAPER_TRAINING = {
+    "num_policies": 5,
+    "tau": 0.005,
+    "kl_reference": "behaviour",
+    "bounded_diversity": False,
+    "grad_clip_scope": "member",
+    "use_diversity": True,
+    "use_dvn": True,
+    "use_delayed_update": True,
+    "use_two_side_clip": True,
+    "normalize_advantages": True,  # Table 7 says False; Table 4 says it matters (design.md §1)
+    "critic_on_shared_batch": False,
+    "gamma": 0.99,
+    "lambda_": 1.0,
+    "lr": 1e-4,
+    "kl_coeff": 1.0,
+    "kl_target": 0.01,
+    "grad_clip": 10.0,
+    "vf_clip_param": float("inf"),  # design.md §1: RLlib 2.61 clamps the squared error
+    "train_batch_size": 10000,
+    "minibatch_size": 1024,
+    "num_epochs": 20,
+}
+PAPER_MODEL = {"fcnet_hiddens": list(DEFAULT_HIDDENS), "fcnet_activation": DEFAULT_ACTIVATION}
 
 # `DEPOConfig.to_dict` marker: num_envs_per_env_runner was not set, it follows K.
 _FOLLOWS_K = "_num_envs_per_env_runner_follows_num_policies"
@@ -146,6 +175,23 @@ class DEPOConfig(PPOConfig):
         from rllib_depo.env_runner import DEPOEnvRunner
 
         self.env_runner_cls = DEPOEnvRunner
+
+    @classmethod
+    def paper(cls) -> "DEPOConfig":
+        """The paper's DEPO: Tables 6 and 7 (Hopper column where they differ per env),
+        256x256 ReLU networks, no observation filter, and its mechanisms (KL to the
+        behaviour member, unbounded diversity, tau 0.005, one clip per member).
+
+        Example:
+            >>> from rllib_depo import DEPOConfig
+            >>> config = DEPOConfig.paper().environment("Walker2d-v5").training(lr=2e-4)
+        """
+        return (
+            cls()
+            .training(**PAPER_TRAINING)
+            .env_runners(observation_filter="NoFilter")
+            .rl_module(model_config=dict(PAPER_MODEL))
+        )
 
     @override(PPOConfig)
     def get_default_rl_module_spec(self) -> RLModuleSpec:
@@ -470,8 +516,8 @@ class DEPOConfig(PPOConfig):
             "aggregation": self.aggregation,
             "bounded_diversity": self.bounded_diversity,
             "normalize_actions": self.normalize_actions,
-            "fcnet_hiddens": [256, 256],
-            "fcnet_activation": "relu",
+            "fcnet_hiddens": list(DEFAULT_HIDDENS),
+            "fcnet_activation": DEFAULT_ACTIVATION,
         }
 
     @override(PPOConfig)

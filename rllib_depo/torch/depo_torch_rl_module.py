@@ -37,6 +37,8 @@ from torch import nn
 from rllib_depo import objectives
 from rllib_depo.names import (
     AGGREGATIONS,
+    DEFAULT_ACTIVATION,
+    DEFAULT_HIDDENS,
     DVN_VALUES,
     ENSEMBLE_EVAL,
     LOG_STD,
@@ -77,8 +79,8 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         self.num_policies = int(cfg.get("num_policies", 5))
         if self.num_policies < 1:
             raise ValueError(f"num_policies={self.num_policies} must be >= 1.")
-        hiddens = list(cfg.get("fcnet_hiddens", [256, 256]))
-        activation = cfg.get("fcnet_activation", "relu")
+        hiddens = list(cfg.get("fcnet_hiddens", DEFAULT_HIDDENS))
+        activation = cfg.get("fcnet_activation", DEFAULT_ACTIVATION)
         obs_dim = int(np.prod(self.observation_space.shape))
         act_dim = int(np.prod(self.action_space.shape))
         k = self.num_policies
