@@ -53,6 +53,9 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_STORAGE = os.path.join(ROOT, "benchmarks", "results", "study")
+# Committed: each finished experiment's final scores and compact curves (`--snapshot`),
+# so a later session reports and continues the sweep without the Tune folders.
+SNAPSHOT = os.path.join(ROOT, "benchmarks", "study")
 DOCS = os.path.join(ROOT, "docs")
 
 
@@ -411,7 +414,7 @@ def worker(args) -> int:
         for env, variant in jobs(args.phase):
             name = experiment_name(env, variant)
             exp_dir = os.path.join(phase_dir, name)
-            if os.path.exists(os.path.join(exp_dir, "final.json")) or not claim(phase_dir, name):
+            if done(args, name) or not claim(phase_dir, name):
                 continue
             try:
                 start = time.time()
@@ -468,7 +471,7 @@ def status(args) -> str:
     lines = []
     for env, variant in jobs(args.phase):
         exp_dir = os.path.join(phase_dir, experiment_name(env, variant))
-        if os.path.exists(os.path.join(exp_dir, "final.json")):
+        if done(args, experiment_name(env, variant)):
             state = "done"
         else:
             steps = [
@@ -483,12 +486,79 @@ def status(args) -> str:
 # ---- report ----------------------------------------------------------------------
 
 
-def load_rows(storage: str):
+def done(args, name: str) -> bool:
+    """Finished here (final.json in the storage) or in an earlier session (snapshot)."""
+    return os.path.exists(
+        os.path.join(args.storage, args.phase, name, "final.json")
+    ) or os.path.exists(os.path.join(SNAPSHOT, args.phase, name + ".json"))
+
+
+# The per-iteration values a snapshot keeps (result keys, "/" for nesting).
+CURVE_KEYS = {
+    "steps": "num_env_steps_sampled_lifetime",
+    "train_return": "env_runners/episode_return_mean",
+    "member_spread": "learners/default_policy/member_spread",
+    "diversity": "learners/default_policy/diversity_reward_mean",
+    "similarity": "learners/default_policy/objective_similarity",
+    "out_of_bounds": "learners/default_policy/means_out_of_bounds",
+    "eval_ensemble": "evaluation/ensemble/episode_return_mean",
+    "eval_policy": "evaluation/env_runners/episode_return_mean",
+}
+
+
+def _curve(trial_dir: str) -> dict:
     rows = []
+    with open(os.path.join(trial_dir, "result.json")) as f:
+        for line in f:
+            with contextlib.suppress(json.JSONDecodeError):
+                rows.append(json.loads(line))
+
+    def get(r, path):
+        for part in path.split("/"):
+            r = r.get(part) if isinstance(r, dict) else None
+        return round(r, 5) if isinstance(r, (int, float)) and math.isfinite(r) else None
+
+    out = {name: [get(r, key) for r in rows] for name, key in CURVE_KEYS.items()}
+    members = sorted(
+        {
+            k
+            for r in rows
+            for k in (r.get("env_runners") or {})
+            if k.endswith("/episode_return_mean") and k.startswith("member_")
+        }
+    )
+    out["members"] = {m.split("/")[0]: [get(r, "env_runners/" + m) for r in rows] for m in members}
+    return out
+
+
+def snapshot(args) -> int:
+    """Copies every finished experiment's rows and curves into SNAPSHOT (to commit)."""
+    count = 0
+    for phase in PHASES:
+        for path in sorted(glob.glob(os.path.join(args.storage, phase, "*", "final.json"))):
+            exp_dir = os.path.dirname(path)
+            with open(path) as f:
+                final = json.load(f)
+            final["curves"] = {os.path.basename(t): _curve(t) for t in trial_dirs(exp_dir)}
+            os.makedirs(os.path.join(SNAPSHOT, phase), exist_ok=True)
+            with open(os.path.join(SNAPSHOT, phase, os.path.basename(exp_dir) + ".json"), "w") as f:
+                json.dump(final, f, separators=(",", ":"))
+            count += 1
+    return count
+
+
+def load_rows(storage: str):
+    """Every finished experiment's rows: this storage's, and earlier sessions' snapshots."""
+    rows, seen = [], set()
     for phase in PHASES:
         for path in sorted(glob.glob(os.path.join(storage, phase, "*", "final.json"))):
+            seen.add((phase, os.path.basename(os.path.dirname(path))))
             with open(path) as f:
                 rows += json.load(f)["rows"]
+        for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "*.json"))):
+            if (phase, os.path.basename(path)[:-5]) not in seen:
+                with open(path) as f:
+                    rows += json.load(f)["rows"]
     return rows
 
 
@@ -593,6 +663,11 @@ def main(argv=None):
         help="write docs/learning.json and the tables; train nothing",
     )
     p.add_argument(
+        "--snapshot",
+        action="store_true",
+        help=f"copy finished experiments' scores and curves into {SNAPSHOT} (to commit)",
+    )
+    p.add_argument(
         "--plot", action="store_true", help="with --report: also draw docs/learning_{env}.png"
     )
     p.add_argument(
@@ -610,6 +685,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.status:
         print(status(args))
+        return 0
+    if args.snapshot:
+        print(f"{snapshot(args)} experiments written to {SNAPSHOT}")
         return 0
     if args.report:
         print(report(args))
