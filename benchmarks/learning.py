@@ -328,11 +328,60 @@ def final_scores(trial_dir: str, episodes: int) -> dict:
             scores = {r.policy: r.mean for r in runs}
             for agg, name in zip(AGGREGATIONS, EVAL_AGGREGATIONS):
                 scores[name] = policy.run(episodes, aggregation=agg).mean
+            scores[EXECUTED] = executed_ensemble(policy, episodes)
         else:
             scores = {"policy": policy.run(episodes).mean}
     finally:
         policy.close()
     return {"checkpoint": os.path.basename(ckpt), "scores": scores}
+
+
+# Eq. 6 over the actions members would execute (means clipped to the action bounds):
+# `bounded_diversity`'s averaging. Scored for every DEPO / IPPO checkpoint; the same as
+# "ensemble" where the run trained with bounded_diversity=True. Without diversity (or
+# with it off in Eq. 19) training does not depend on the setting, so this is what the
+# same run would score with bounded_diversity=True.
+EXECUTED = "ensemble_executed"
+
+
+def executed_ensemble(policy, episodes: int) -> float:
+    module = policy.module
+    before = module.bounded_diversity
+    module.bounded_diversity = True
+    try:
+        return policy.run(episodes, aggregation="average").mean
+    finally:
+        module.bounded_diversity = before
+
+
+def add_executed_ensemble(args) -> int:
+    """Adds the EXECUTED score to finished experiments scored before it existed."""
+    from rllib_depo.tools.evaluation import CheckpointPolicy
+
+    count = 0
+    for path in sorted(glob.glob(os.path.join(args.storage, "*", "*", "final.json"))):
+        with open(path) as f:
+            final = json.load(f)
+        changed = False
+        for r, t in zip(final["rows"], trial_dirs(os.path.dirname(path))):
+            if r["algo"] == "PPO" or r.get(EXECUTED) is not None:
+                continue
+            ckpt = os.path.join(t, r["checkpoint"])
+            policy = CheckpointPolicy(ckpt, seed=10_000)
+            try:
+                r[EXECUTED] = executed_ensemble(policy, final["episodes"])
+            finally:
+                policy.close()
+            changed = True
+            count += 1
+            print(
+                f"{os.path.basename(os.path.dirname(path))} seed {r['seed']}: {EXECUTED} {r[EXECUTED]:.0f}",
+                flush=True,
+            )
+        if changed:
+            with open(path, "w") as f:
+                json.dump(final, f, indent=1)
+    return count
 
 
 def row(phase: str, env: str, variant: str, seed, env_steps: int, scores: dict) -> dict:
@@ -348,6 +397,7 @@ def row(phase: str, env: str, variant: str, seed, env_steps: int, scores: dict) 
         "seed": seed,
         "env_steps": env_steps,
         "ensemble": get("ensemble"),
+        EXECUTED: get(EXECUTED),
         "elite": get("elite"),
         "median": get("median"),
         "voting": get("voting"),
@@ -574,7 +624,16 @@ def _fmt(s):
     return "n/a" if s is None else f"{s[0]:.0f} +- {s[1]:.0f}"
 
 
-COLUMNS = ("ensemble", "elite", "median", "voting", "mean_member", "best_member", "policy")
+COLUMNS = (
+    "ensemble",
+    EXECUTED,
+    "elite",
+    "median",
+    "voting",
+    "mean_member",
+    "best_member",
+    "policy",
+)
 
 
 def table(rows, phase: str) -> str:
@@ -663,6 +722,11 @@ def main(argv=None):
         help="write docs/learning.json and the tables; train nothing",
     )
     p.add_argument(
+        "--add-executed-ensemble",
+        action="store_true",
+        help=f"score {EXECUTED} for finished experiments that lack it",
+    )
+    p.add_argument(
         "--snapshot",
         action="store_true",
         help=f"copy finished experiments' scores and curves into {SNAPSHOT} (to commit)",
@@ -685,6 +749,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.status:
         print(status(args))
+        return 0
+    if args.add_executed_ensemble:
+        print(f"{add_executed_ensemble(args)} trials scored")
         return 0
     if args.snapshot:
         print(f"{snapshot(args)} experiments written to {SNAPSHOT}")

@@ -767,6 +767,11 @@ class DEPO(PPO):
                         load, local_env_runner=group.local_env_runner is not None
                     )
 
+    def _log_member_steps(self, episodes) -> None:
+        """Kept so that checkpoints written by rllib-depo 0.1.0 (whose pickled DEPO class
+        names this method) still load; per-member steps are now logged by the
+        `rllib_depo.callbacks.log_member_steps` env-runner callback."""
+
     # ---- evaluation: the Eq. 6 ensemble and every member ---------------------
 
     def _set_eval_policy_mode(self, mode) -> None:
