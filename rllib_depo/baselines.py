@@ -8,7 +8,8 @@ from rllib_depo.names import DEFAULT_ACTIVATION, DEFAULT_HIDDENS
 from rllib_depo.observation_filter import install_mean_std_filter
 
 # PPO settings copied from the DEPO config (PPO's own meaning of each is the same).
-_SHARED_TRAINING = (
+# Also what the tuned examples give PPO and IPPO (tuned_examples/generate.py).
+PPO_SETTINGS = (
     "lr",
     "gamma",
     "lambda_",
@@ -52,7 +53,7 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
         num_learners=depo_config.num_learners,
         num_gpus_per_learner=depo_config.num_gpus_per_learner,
     )
-    ppo.training(**{name: getattr(depo_config, name) for name in _SHARED_TRAINING})
+    ppo.training(**{name: getattr(depo_config, name) for name in PPO_SETTINGS})
     ppo.rl_module(
         model_config=DefaultModelConfig(
             fcnet_hiddens=list(model.get("fcnet_hiddens", DEFAULT_HIDDENS)),

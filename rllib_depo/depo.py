@@ -62,6 +62,42 @@ from rllib_depo.spaces import probe_module_spaces
 logger = logging.getLogger(__name__)
 
 
+# DEPO's defaults, chosen by the learning study (benchmarks/learning.py, README
+# "Results"): the PPO paper's MuJoCo settings (Schulman et al. 2017, Table 3: 2048-step
+# batches, here 2000 = 5 env copies x 400, Adam 3e-4, 10 epochs of minibatch 64, gamma
+# 0.99, lambda 0.95, clip 0.2; 64x64 tanh networks) shared with the PPO and IPPO
+# baselines (`ppo_config_like` copies them), RLlib's adaptive KL penalty (0.2, target
+# 0.01), observation normalisation, and the mechanisms the screening favoured: every
+# critic on the whole shared batch (5x the rows of its own).
+DEFAULT_TRAINING = {
+    "num_policies": 5,
+    "train_batch_size": 2000,
+    "minibatch_size": 64,
+    "num_epochs": 10,
+    "lr": 3e-4,
+    "gamma": 0.99,
+    "lambda_": 0.95,
+    "clip_param": 0.2,
+    "vf_clip_param": float("inf"),  # design.md §1: RLlib 2.61 clamps the squared error
+    "entropy_coeff": 0.0,
+    "use_kl_loss": True,
+    "kl_coeff": 0.2,
+    "kl_target": 0.01,
+    "grad_clip": 10.0,
+    "critic_on_shared_batch": True,
+    "use_diversity": False,
+    "bounded_diversity": False,
+    "tau": 0.005,
+    "kl_reference": "behaviour",
+    "grad_clip_scope": "member",
+    "use_dvn": True,
+    "use_delayed_update": True,
+    "use_two_side_clip": True,
+    "normalize_advantages": True,
+}
+DEFAULT_MODEL = {"fcnet_hiddens": list(DEFAULT_HIDDENS), "fcnet_activation": DEFAULT_ACTIVATION}
+DEFAULT_OBSERVATION_FILTER = "MeanStdFilter"
+
 # The paper's settings (Tables 6 and 7, Hopper column where they differ per env, and
 # its mechanisms as Secs. 3.4-3.5 and Eqs. 12-14, 19-21 have them): `DEPOConfig.paper()`.
 PAPER_TRAINING = {
@@ -87,7 +123,7 @@ PAPER_TRAINING = {
     "minibatch_size": 1024,
     "num_epochs": 20,
 }
-PAPER_MODEL = {"fcnet_hiddens": list(DEFAULT_HIDDENS), "fcnet_activation": DEFAULT_ACTIVATION}
+PAPER_MODEL = {"fcnet_hiddens": [256, 256], "fcnet_activation": "relu"}  # Sec. 4.1
 
 # `DEPOConfig.to_dict` marker: num_envs_per_env_runner was not set, it follows K.
 _FOLLOWS_K = "_num_envs_per_env_runner_follows_num_policies"
@@ -123,17 +159,10 @@ class DEPOConfig(PPOConfig):
 
     def __init__(self, algo_class=None):
         super().__init__(algo_class=algo_class or DEPO)
-        # DEPO settings (paper defaults).
-        self.num_policies = 5
-        self.tau = 0.005
-        self.use_diversity = True
-        self.use_dvn = True
-        self.use_delayed_update = True
-        self.use_two_side_clip = True
-        self.normalize_advantages = True
-        self.critic_on_shared_batch = False
+        # DEPO's settings and the PPO settings it sets differently: DEFAULT_TRAINING
+        # (the learning study's; `DEPOConfig.paper()` for the paper's).
         self.aggregation = "average"
-        # Ablations of Sec. 4.4 (paper defaults).
+        # Ablations of Sec. 4.4 (off: the paper's DEPO).
         self.use_data_sharing = True
         self.fusion = "bisector"
         self.fusion_beta = 0.5
@@ -142,28 +171,14 @@ class DEPOConfig(PPOConfig):
         self.use_bootstrap_masks = False
         self.bootstrap_mask_prob = 0.5
         self.use_value_replay = False
-        # Remedies for small budgets (docs/design.md, "Small budgets"); paper values.
-        self.kl_reference = "behaviour"
-        self.bounded_diversity = False
-        self.grad_clip_scope = "member"
         # Learner arithmetic (`.learners(learner_precision=...)`).
         self.learner_precision = "fp32"
         # What an evaluation scores (`.evaluation(evaluation_policies=...)`).
         self.evaluation_policies = DEFAULT_EVALUATION_POLICIES
-        # PPO settings DEPO sets differently (Tables 6, 7).
-        self.gamma = 0.99
-        self.lambda_ = 1.0
-        self.lr = 1e-4
-        self.kl_coeff = 1.0
-        self.kl_target = 0.01
-        self.grad_clip = 10.0
-        # RLlib 2.61 clamps the squared value error itself (not the value change,
-        # as the paper's RLlib did): at MuJoCo return scales that zeroes the
-        # critic's gradient on most rows. Off by default; give PPO baselines the same.
-        self.vf_clip_param = float("inf")
-        self.train_batch_size = 10000
-        self.minibatch_size = 1024
-        self.num_epochs = 20
+        for name, value in DEFAULT_TRAINING.items():
+            setattr(self, name, value)
+        # Observation normalisation (RLlib's MeanStdFilter connector; design.md §2).
+        self.observation_filter = DEFAULT_OBSERVATION_FILTER
         # One env copy per member unless set: see `num_envs_per_env_runner`.
         self._num_envs_per_env_runner_user = None
         # Per-member episode returns and env steps.

@@ -21,10 +21,17 @@ class IPPOConfig(DEPOConfig):
         self.use_data_sharing = False
         self.use_diversity = False
         self.use_two_side_clip = False
+        # Independent members: critic k learns from the rows member k collected.
+        self.critic_on_shared_batch = False
 
     @override(DEPOConfig)
     def validate(self) -> None:
-        for name in ("use_data_sharing", "use_diversity", "use_two_side_clip"):
+        for name in (
+            "use_data_sharing",
+            "use_diversity",
+            "use_two_side_clip",
+            "critic_on_shared_batch",
+        ):
             if getattr(self, name):
                 self._value_error(
                     f"IPPO trains independent PPO policies: {name} must stay False. For "

@@ -96,9 +96,10 @@ KL_REFERENCES = ("behaviour", "own")
 GRAD_CLIP_SCOPES = ("member", "network")
 OBSERVATION_FILTERS = ("NoFilter", "MeanStdFilter")
 LEARNER_PRECISIONS = ("fp32", "bf16")
-# The paper's networks (Sec. 4.1): two hidden layers of 256 ReLU units.
-DEFAULT_HIDDENS = (256, 256)
-DEFAULT_ACTIVATION = "relu"
+# DEPO's default networks (the learning study's, PPO's MuJoCo ones): two hidden
+# layers of 64 tanh units. The paper's are 256x256 ReLU (`DEPOConfig.paper()`).
+DEFAULT_HIDDENS = (64, 64)
+DEFAULT_ACTIVATION = "tanh"
 
 # ---- batch columns ------------------------------------------------------------------
 # Written at sampling time: the index of the behaviour member.

@@ -18,6 +18,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TUNED = os.path.join(ROOT, "tuned_examples")
 SMALL = os.path.join(TUNED, "inverted-pendulum-depo.yaml")
 MUJOCO_FILES = sorted(f for f in glob.glob(os.path.join(TUNED, "*.yaml")) if f != SMALL)
+PAPER_FILES = [f for f in MUJOCO_FILES if f.endswith("-paper.yaml")]
+DEFAULT_FILES = [f for f in MUJOCO_FILES if not f.endswith("-paper.yaml")]
 
 # The paper's Table 6 (lr, lambda, SGD epochs per env), typed in from the paper.
 TABLE6 = {
@@ -34,9 +36,14 @@ def run_cli(*args, timeout=600):
     return run_group([sys.executable, "-m", "rllib_depo", *args], timeout)
 
 
-def test_there_is_a_depo_ppo_and_ippo_file_per_paper_env():
+def test_there_is_a_depo_ppo_and_ippo_file_per_paper_env_in_both_sets():
     names = {os.path.basename(f) for f in MUJOCO_FILES}
-    expected = {f"{env.lower()}-{kind}.yaml" for env in TABLE6 for kind in ("depo", "ppo", "ippo")}
+    expected = {
+        f"{env.lower()}-{kind}{suffix}.yaml"
+        for env in TABLE6
+        for kind in ("depo", "ppo", "ippo")
+        for suffix in ("", "-paper")
+    }
     assert names == expected
 
 
@@ -52,7 +59,7 @@ def test_tuned_examples_are_what_generate_py_writes(tmp_path):
             assert a.read() == b.read(), f"{f} was edited by hand; edit tuned_examples/generate.py"
 
 
-@pytest.mark.parametrize("path", MUJOCO_FILES, ids=os.path.basename)
+@pytest.mark.parametrize("path", PAPER_FILES, ids=os.path.basename)
 def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, path):
     from rllib_depo.tools.tuned_examples import load_experiments, prepare
 
@@ -85,12 +92,69 @@ def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, pa
         if exp.run in ("DEPO", "IPPO"):
             assert module.num_policies == 5
             assert config.tau == 0.005
+            if exp.run == "DEPO":  # the paper's mechanisms, as DEPOConfig.paper()
+                paper = type(config).paper()
+                for key in (
+                    "kl_reference",
+                    "bounded_diversity",
+                    "grad_clip_scope",
+                    "critic_on_shared_batch",
+                    "use_diversity",
+                    "observation_filter",
+                ):
+                    assert getattr(config, key) == getattr(paper, key), key
         else:
             assert exp.run == "PPO"
         weights = [p for p in module.parameters() if p.dim() >= 2]
         assert any(p.shape[-1] == 256 for p in weights)
     finally:
         algo.stop()
+
+
+@pytest.mark.parametrize("path", DEFAULT_FILES, ids=os.path.basename)
+def test_default_tuned_example_holds_depos_defaults_for_all_three_algorithms(path):
+    """The files hold DEPOConfig()'s defaults (DEPO) and the same shared settings, network
+    and observation filter for PPO and IPPO, at the study's 1M-step budget."""
+    from rllib_depo import DEPOConfig
+    from rllib_depo.baselines import PPO_SETTINGS
+    from rllib_depo.tools.tuned_examples import load_experiments, prepare
+
+    ((name, spec),) = load_experiments(path).items()
+    assert spec["stop"] == {"num_env_steps_sampled_lifetime": 1_000_000}
+    exp = prepare(name, spec, path)
+    config = exp.trainable.get_default_config().update_from_dict(dict(exp.config, env=exp.env))
+    defaults = DEPOConfig()
+    for key in PPO_SETTINGS:
+        assert getattr(config, key) == getattr(defaults, key), key
+    assert config.model_config["fcnet_hiddens"] == defaults.model_config["fcnet_hiddens"]
+    if exp.run == "DEPO":
+        for key, value in vars(defaults).items():
+            if key in (
+                "_is_frozen",
+                "algo_class",
+                "env",
+                "num_env_runners",
+                "evaluation_interval",
+                "evaluation_duration",
+                "evaluation_num_env_runners",
+                "_model_config",
+            ):
+                continue
+            if isinstance(value, (bool, int, float, str)):
+                assert getattr(config, key) == value, key
+    else:  # PPO and IPPO see through the same filter
+        pipe = config.build_env_to_module_connector(spaces={"__env_single__": (gym_space(exp.env))})
+        assert any(type(c).__name__ == "MeanStdFilter" for c in pipe.connectors), exp.run
+
+
+def gym_space(env_id):
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
 
 
 @pytest.fixture(scope="module")

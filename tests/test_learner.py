@@ -32,7 +32,7 @@ def build(k=3, batch=600, **training):
 
 @pytest.fixture(scope="module")
 def setup():
-    return build(k=3, batch=600, normalize_advantages=False)
+    return build(k=3, batch=600, normalize_advantages=False, critic_on_shared_batch=False)
 
 
 def module_of(learner):

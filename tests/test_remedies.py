@@ -297,8 +297,10 @@ def test_mean_std_filter_updates_in_training_and_is_frozen_in_evaluation():
     ppo = ppo_config_like(depo)
     assert _filter_pieces(ppo) == [("MeanStdFilter", True)]
     assert _filter_pieces(ppo.get_evaluation_config_object()) == [("MeanStdFilter", False)]
-    assert _filter_pieces(DEPOConfig().environment(ENV)) == []
-    assert _filter_pieces(ppo_config_like(DEPOConfig().environment(ENV))) == []
+    # On by default; "NoFilter" turns it off (for PPO too).
+    assert _filter_pieces(DEPOConfig().environment(ENV)) == [("MeanStdFilter", True)]
+    off = DEPOConfig().environment(ENV).env_runners(observation_filter="NoFilter")
+    assert _filter_pieces(off) == [] and _filter_pieces(ppo_config_like(off)) == []
 
 
 def _filter_count(env_runner):

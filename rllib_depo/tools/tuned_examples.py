@@ -317,6 +317,7 @@ def prepare(
             raise
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             raise UserInputError(f"{source}: {name}: {e}") from None
+        config = with_observation_filter(trainable, config)
     return Experiment(
         name=name,
         run=spec["run"],
@@ -327,6 +328,24 @@ def prepare(
         trainable=trainable,
         num_samples=samples,
     )
+
+
+def with_observation_filter(trainable, config: Dict[str, Any]) -> Dict[str, Any]:
+    """``observation_filter: MeanStdFilter`` for algorithms that ignore it on RLlib's new
+    stack (all but DEPO and IPPO): RLlib's MeanStdFilter connector put into the config
+    (updating in training, frozen in evaluation), as old RLlib tuned examples meant."""
+    from rllib_depo.depo import DEPO
+    from rllib_depo.observation_filter import MeanStdFilterConnector
+
+    if issubclass(trainable, DEPO) or config.get("observation_filter") != "MeanStdFilter":
+        return config
+    config = dict(config)
+    inner = config.get("env_to_module_connector")
+    config["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=True)
+    evaluation = dict(config.get("evaluation_config") or {})
+    evaluation["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=False)
+    config["evaluation_config"] = evaluation
+    return config
 
 
 def check_env_exists(env) -> None:
