@@ -107,6 +107,8 @@ PAPER = {
     "grad_clip_scope": "member",
     "tau": 0.005,
     "observation_filter": "NoFilter",
+    "use_diversity": True,
+    "critic_on_shared_batch": False,
 }
 REMEDIES = {
     "obsnorm": {"observation_filter": "MeanStdFilter"},
@@ -124,6 +126,27 @@ PPO_BASE = {"observation_filter": "MeanStdFilter"}
 # diversity regularisation and bounded diversity.
 OBS = {**PAPER, **REMEDIES["obsnorm"]}
 SHARED_CRITIC = {"critic_on_shared_batch": True}
+
+
+def _default_mechanisms():
+    """DEPOConfig()'s own settings (those PPO does not have), and a check that the
+    study's shared settings are DEPOConfig()'s: the confirmation's "depo" is the default."""
+    from rllib_depo.baselines import PPO_SETTINGS
+    from rllib_depo.depo import DEFAULT_MODEL, DEFAULT_OBSERVATION_FILTER, DEFAULT_TRAINING
+
+    mismatched = {
+        k: (v, DEFAULT_TRAINING.get(k)) for k, v in BASE.items() if DEFAULT_TRAINING.get(k) != v
+    }
+    assert not mismatched and MODEL == DEFAULT_MODEL, (
+        f"the study's BASE is not DEPOConfig()'s: {mismatched}"
+    )
+    own = {
+        k: v for k, v in DEFAULT_TRAINING.items() if k not in PPO_SETTINGS and k != "num_policies"
+    }
+    return {**own, "observation_filter": DEFAULT_OBSERVATION_FILTER}
+
+
+DEFAULT_MECHANISMS = _default_mechanisms()
 
 
 def _variants():
@@ -145,6 +168,8 @@ def _variants():
         "DEPO",
         {**OBS, "use_diversity": False, **SHARED_CRITIC, "use_two_side_clip": False},
     )
+    # Confirmation: DEPO's defaults (DEPOConfig(), chosen from the screening) and the paper.
+    v["depo"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS})
     v["ppo"] = ("PPO", dict(PPO_BASE))
     v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
@@ -168,10 +193,11 @@ PHASES = {
             "depo-all",
             "ppo",
             "depo-obsnorm",
-            # round 2: what keeps DEPO behind PPO (see OBS above)
-            "depo-obs-nodiv",
+            # round 2: what keeps DEPO behind PPO (see OBS above); the two candidates
+            # for the defaults first
             "depo-obs-nodiv-sc",
             "depo-obs-bounded-sc",
+            "depo-obs-nodiv",
             "depo-obs-nodiv-sc-ppoclip",
             "depo-obs-bounded",
             # each remedy alone, PPO's own settings

@@ -47,7 +47,8 @@ def make_configs(args):
     configs = {}
     for precision in args.precisions:
         depo = (
-            DEPOConfig()
+            # The paper's DEPO (its mechanisms, filter off), sizes from the arguments.
+            DEPOConfig.paper()
             .environment(args.env)
             .env_runners(
                 num_env_runners=args.num_env_runners, num_envs_per_env_runner=args.num_envs
