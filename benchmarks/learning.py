@@ -5,8 +5,9 @@ the seeds its trials) below ``--storage``; the sweep resumes after any interrupt
 finished experiments are kept, unfinished trials continue from their last checkpoint
 (every ``--checkpoint-freq`` iterations), missing ones start. Each finished
 experiment's final scores are written to ``{storage}/{phase}/{name}/final.json`` at
-once, and ``--report`` turns all of them into ``docs/learning.json``,
-``docs/learning.md`` and curves.
+once, and ``--report`` turns all of them into ``docs/learning.json`` and the tables
+of ``docs/learning.md`` (between its markers; the analysis around them is written by
+hand), ``--plot`` into curves.
 
 Phases (``PHASES``):
 
@@ -707,9 +708,28 @@ def report(args) -> str:
                 table(rows, phase),
             ]
     text = "\n".join(parts) + "\n"
+    os.makedirs(args.storage, exist_ok=True)
     with open(os.path.join(args.storage, "tables.md"), "w") as f:
         f.write(text)
+    write_tables(os.path.join(DOCS, "learning.md"), text)
     return text
+
+
+TABLES_BEGIN, TABLES_END = "<!-- tables: benchmarks/learning.py --report -->", "<!-- /tables -->"
+
+
+def write_tables(path: str, text: str) -> None:
+    """Puts the tables between the markers of ``path`` (the analysis around them is
+    written by hand); a file without the markers gets them appended."""
+    block = f"{TABLES_BEGIN}\n{text}{TABLES_END}\n"
+    old = open(path).read() if os.path.exists(path) else ""
+    if TABLES_BEGIN in old and TABLES_END in old:
+        head, rest = old.split(TABLES_BEGIN, 1)
+        new = head + block + rest.split(TABLES_END, 1)[1].lstrip("\n")
+    else:
+        new = old + ("\n" if old else "") + block
+    with open(path, "w") as f:
+        f.write(new)
 
 
 def plot(args) -> None:

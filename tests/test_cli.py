@@ -179,7 +179,10 @@ def test_small_example_trains_through_the_cli(small_run):
     storage, code, out, err = small_run
     assert code == 0, err[-3000:]
     line = next(l for l in out.splitlines() if re.search(r"iter\s+1\b", l))
-    assert "env steps      2000" in line and "best member" in line and "diversity" in line, line
+    # 2000 steps (RLlib may take up to one more vector step) and the best member's return;
+    # no diversity column: the defaults train without the diversity regularisation.
+    steps = int(re.search(r"env steps\s+(\d+)", line).group(1))
+    assert 2000 <= steps < 2005 and "best member" in line and "diversity" not in line, line
     (trial,) = glob.glob(str(storage / "inverted-pendulum-depo" / "DEPO_*"))
     with open(os.path.join(trial, "result.json")) as f:
         results = [json.loads(l) for l in f if l.strip()]
@@ -443,7 +446,7 @@ def test_bad_tuned_example_is_one_clear_message(tmp_path, capsys, text, expected
 def test_config_overrides_merge_into_nested_mappings():
     from rllib_depo.tools.tuned_examples import load_experiments, prepare
 
-    path = os.path.join(TUNED, "hopper-ppo.yaml")
+    path = os.path.join(TUNED, "hopper-ppo-paper.yaml")
     ((name, spec),) = load_experiments(path).items()
     exp = prepare(
         name,
@@ -603,9 +606,8 @@ def test_every_option_is_documented_in_help():
 
 
 def test_train_says_what_a_file_needs_against_what_ray_gets_before_starting(capsys):
-    path = os.path.join(
-        TUNED, "hopper-depo.yaml"
-    )  # 10 env runners, an evaluation runner, the driver
+    # 10 env runners, an evaluation runner, the driver
+    path = os.path.join(TUNED, "hopper-depo-paper.yaml")
     assert main(["train", "file", path, "--num-cpus", "2"]) == EXIT_USAGE
     err = capsys.readouterr().err
     assert "needs 12 CPU per trial" in err and "10 env runner(s)" in err and "has 2 CPU" in err, err

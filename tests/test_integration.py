@@ -30,7 +30,10 @@ K = 3
 
 
 def hopper_config(num_env_runners=0, **training):
-    kw = dict(num_policies=K, train_batch_size=600, minibatch_size=300, num_epochs=2)
+    # Diversity on (off by default) so every DEPO metric and state is exercised.
+    kw = dict(
+        num_policies=K, train_batch_size=600, minibatch_size=300, num_epochs=2, use_diversity=True
+    )
     kw.update(training)
     return (
         DEPOConfig()

@@ -54,6 +54,7 @@ PAPER_COMMON = """\
 
 PAPER_DEPO = """\
     num_policies: 5
+    use_diversity: true
     tau: 0.005
     use_dvn: true
     use_delayed_update: true
@@ -71,6 +72,7 @@ PAPER_DEPO = """\
 
 PAPER_IPPO = """\
     num_policies: 5
+    observation_filter: NoFilter
     model_config: {fcnet_hiddens: [256, 256], fcnet_activation: relu}
 """
 
@@ -112,7 +114,9 @@ def default_config_lines(kind: str) -> str:
     from rllib_depo.baselines import PPO_SETTINGS
     from rllib_depo.depo import DEFAULT_MODEL, DEFAULT_OBSERVATION_FILTER, DEFAULT_TRAINING
 
-    lines = ["    num_env_runners: 1", f"    observation_filter: {DEFAULT_OBSERVATION_FILTER}"]
+    # Two CPUs per trial: sampling in the trial's own process, one evaluation runner
+    # (RLlib passes MeanStdFilter statistics to remote evaluation runners only).
+    lines = ["    num_env_runners: 0", f"    observation_filter: {DEFAULT_OBSERVATION_FILTER}"]
     for key, value in DEFAULT_TRAINING.items():
         if kind == "depo" or key in PPO_SETTINGS or (kind == "ippo" and key == "num_policies"):
             lines.append(f"    {'lambda' if key == 'lambda_' else key}: {_yaml_value(value)}")

@@ -29,4 +29,5 @@ halfcheetah-ippo-paper:
     evaluation_num_env_runners: 1
     evaluation_config: {explore: false, num_envs_per_env_runner: 1}
     num_policies: 5
+    observation_filter: NoFilter
     model_config: {fcnet_hiddens: [256, 256], fcnet_activation: relu}

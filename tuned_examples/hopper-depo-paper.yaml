@@ -28,6 +28,7 @@ hopper-depo-paper:
     evaluation_num_env_runners: 1
     evaluation_config: {explore: false, num_envs_per_env_runner: 1}
     num_policies: 5
+    use_diversity: true
     tau: 0.005
     use_dvn: true
     use_delayed_update: true

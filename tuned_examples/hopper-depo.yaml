@@ -8,7 +8,7 @@ hopper-depo:
   stop:
     num_env_steps_sampled_lifetime: 1000000
   config:
-    num_env_runners: 1
+    num_env_runners: 0
     observation_filter: MeanStdFilter
     num_policies: 5
     train_batch_size: 2000

@@ -8,7 +8,7 @@ hopper-ppo:
   stop:
     num_env_steps_sampled_lifetime: 1000000
   config:
-    num_env_runners: 1
+    num_env_runners: 0
     observation_filter: MeanStdFilter
     train_batch_size: 2000
     minibatch_size: 64
