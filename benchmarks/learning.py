@@ -16,6 +16,8 @@ Phases (``PHASES``):
   without its KL penalty and gradient clip (PPO's settings are chosen for PPO).
 - ``confirmation``: Hopper-v5 and Walker2d-v5, 1M env steps, seeds 0-2: DEPO with
   the chosen defaults, DEPO with the paper's mechanisms, PPO, IPPO.
+- ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
+  learner in fp32 and under bf16 autocast (``learner_precision``).
 
 All variants share ``BASE``: the PPO paper's MuJoCo settings (Schulman et al.
 2017, Table 3: 2048-step batches, here 2000 = 5 env copies x 400, Adam 3e-4,
@@ -171,6 +173,8 @@ def _variants():
     )
     # Confirmation: DEPO's defaults (DEPOConfig(), chosen from the screening) and the paper.
     v["depo"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS})
+    # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
+    v["depo-bf16"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
     v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
@@ -224,6 +228,14 @@ PHASES = {
         "eval_every": 1,
         "variants": ("depo-all", "ppo"),
     },
+    # fp32 against bf16 autocast in the learner, DEPO's defaults, same seeds and budget.
+    "precision": {
+        "envs": ("Hopper",),
+        "steps": 300_000,
+        "seeds": (0, 1, 2),
+        "eval_every": None,
+        "variants": ("depo", "depo-bf16"),
+    },
     "confirmation": {
         "envs": ("Hopper", "Walker2d"),
         "steps": 1_000_000,
@@ -245,6 +257,7 @@ def make_config(env: str, variant: str, eval_every):
     algo, settings = VARIANTS[variant]
     settings = dict(settings)
     obs_filter = settings.pop("observation_filter", "NoFilter")
+    precision = settings.pop("learner_precision", "fp32")
     cls = IPPOConfig if algo == "IPPO" else DEPOConfig
     config = (
         cls()
@@ -253,6 +266,7 @@ def make_config(env: str, variant: str, eval_every):
             num_env_runners=0, num_envs_per_env_runner=NUM_POLICIES, observation_filter=obs_filter
         )
         .training(num_policies=NUM_POLICIES, **{**BASE, **settings})
+        .learners(learner_precision=precision)
         .rl_module(model_config=dict(MODEL))
         .evaluation(
             evaluation_interval=eval_every,
@@ -683,7 +697,7 @@ def table(rows, phase: str) -> str:
             )
             out.append(
                 f"| {env}-v5 | {variant} | {len(sel)} | "
-                + " | ".join(_fmt(_stats([r[c] for r in sel])) for c in COLUMNS)
+                + " | ".join(_fmt(_stats([r.get(c) for r in sel])) for c in COLUMNS)
                 + f" | {_fmt(gap)} |"
             )
     return "\n".join(out)

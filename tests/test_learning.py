@@ -1,4 +1,6 @@
-"""DEPO learns: InvertedPendulum-v5 within 60k env steps (about a minute here).
+"""DEPO learns: InvertedPendulum-v5 within 60k env steps (about a minute here), with its
+default settings, in fp32 and under bf16 autocast (the learning A/B of the precision
+setting: both must reach the same threshold in the same budget).
 
 Threshold: the Eq. 6 ensemble's deterministic evaluation return reaches 500
 (the maximum is 1000). The same check shows the threshold means something: the
@@ -23,7 +25,26 @@ def ensemble_return(algo):
     return algo.evaluate()[ENSEMBLE_EVAL][EPISODE_RETURN_MEAN]
 
 
-def test_depo_ensemble_learns_inverted_pendulum(ray_session):
+def _bf16_unsupported() -> str:
+    from rllib_depo.torch.depo_torch_learner import check_precision
+
+    try:
+        check_precision("bf16", torch.device("cpu"))
+    except ValueError as e:
+        return str(e)
+    return ""
+
+
+@pytest.mark.parametrize(
+    "precision",
+    [
+        "fp32",
+        pytest.param(
+            "bf16", marks=pytest.mark.skipif(bool(_bf16_unsupported()), reason="no native bf16")
+        ),
+    ],
+)
+def test_depo_ensemble_learns_inverted_pendulum(ray_session, precision):
     config = (
         DEPOConfig()
         .environment("InvertedPendulum-v5")
@@ -37,6 +58,7 @@ def test_depo_ensemble_learns_inverted_pendulum(ray_session):
             lambda_=0.95,
         )
         .rl_module(model_config={"fcnet_hiddens": [64, 64]})
+        .learners(learner_precision=precision)
         .evaluation(evaluation_duration=5, evaluation_num_env_runners=0)
         .debugging(seed=0)
     )
@@ -51,7 +73,9 @@ def test_depo_ensemble_learns_inverted_pendulum(ray_session):
                 history.append(ensemble_return(algo))
                 if history[-1] >= THRESHOLD:
                     break
-        print(f"untrained {untrained:.1f}; ensemble returns every 5 iterations: {history}")
+        print(
+            f"{precision}: untrained {untrained:.1f}; ensemble returns every 5 iterations: {history}"
+        )
         assert history[-1] >= THRESHOLD, history
 
         # Sign-flip the trained members' action means on the evaluation env
