@@ -7,7 +7,10 @@ finished experiments are kept, unfinished trials continue from their last checkp
 experiment's final scores are written to ``{storage}/{phase}/{name}/final.json`` at
 once, and ``--report`` turns all of them into ``docs/learning.json`` and the tables
 of ``docs/learning.md`` (between its markers; the analysis around them is written by
-hand), ``--plot`` into curves.
+hand), ``--plot`` into curves. ``--snapshot`` (run it, and commit, at every stop) copies
+finished experiments' scores and curves into ``benchmarks/study/`` and archives the
+unfinished ones there (checkpoints and Tune's state, a few MB each): a later session,
+even on a fresh checkout, skips the former and continues the latter.
 
 Phases (``PHASES``):
 
@@ -509,6 +512,8 @@ def worker(args) -> int:
                 continue
             try:
                 start = time.time()
+                if restore_unfinished(phase_dir, args.phase, name):
+                    print(f"{name}: continuing from an earlier session's archive", flush=True)
                 exp = build_experiment(args.phase, env, variant)
                 grid = run_experiment(
                     exp,
@@ -570,6 +575,8 @@ def status(args) -> str:
                 for t in trial_dirs(exp_dir)
             ]
             state = f"{len(steps)} trial(s) started, env steps {steps}" if steps else "not started"
+            if not steps and os.path.exists(_archive(args.phase, experiment_name(env, variant))):
+                state = "unfinished in an earlier session: continues from its archive"
         lines.append(f"{experiment_name(env, variant):32s} {state}")
     return "\n".join(lines)
 
@@ -634,8 +641,52 @@ def snapshot(args) -> int:
             os.makedirs(os.path.join(SNAPSHOT, phase), exist_ok=True)
             with open(os.path.join(SNAPSHOT, phase, os.path.basename(exp_dir) + ".json"), "w") as f:
                 json.dump(final, f, separators=(",", ":"))
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(_archive(phase, os.path.basename(exp_dir)))
             count += 1
     return count
+
+
+# Unfinished experiments travel to the next session as archives (`--snapshot`): their
+# trials' checkpoints and Tune's state, unpacked into the storage by the worker
+# that takes the experiment, which then continues it from those checkpoints.
+def _archive(phase: str, name: str) -> str:
+    return os.path.join(SNAPSHOT, phase, "unfinished", name + ".tar.gz")
+
+
+def archive_unfinished(args) -> int:
+    """Packs every started, unfinished experiment of the storage (its trials' results
+    and checkpoints, the 2 newest each, and Tune's state: the newest checkpoint Tune's
+    state knows is among them) into ``benchmarks/study/{phase}/unfinished``."""
+    import tarfile
+
+    count = 0
+    for phase in PHASES:
+        for exp_dir in sorted(glob.glob(os.path.join(args.storage, phase, "*", ""))):
+            exp_dir = exp_dir.rstrip(os.sep)
+            name = os.path.basename(exp_dir)
+            if os.path.exists(os.path.join(exp_dir, "final.json")):
+                continue
+            if not glob.glob(os.path.join(exp_dir, "*", "checkpoint_*")):
+                continue
+            os.makedirs(os.path.dirname(_archive(phase, name)), exist_ok=True)
+            with tarfile.open(_archive(phase, name), "w:gz") as tar:
+                tar.add(exp_dir, arcname=name)
+            count += 1
+    return count
+
+
+def restore_unfinished(phase_dir: str, phase: str, name: str) -> bool:
+    """Unpacks an earlier session's archive of experiment ``name`` unless the storage
+    has the experiment already; True if it did."""
+    import tarfile
+
+    path = _archive(phase, name)
+    if os.path.exists(os.path.join(phase_dir, name)) or not os.path.exists(path):
+        return False
+    with tarfile.open(path) as tar:
+        tar.extractall(phase_dir, filter="data")
+    return True
 
 
 def load_rows(storage: str):
@@ -789,7 +840,8 @@ def main(argv=None):
     p.add_argument(
         "--snapshot",
         action="store_true",
-        help=f"copy finished experiments' scores and curves into {SNAPSHOT} (to commit)",
+        help=f"copy finished experiments' scores and curves into {SNAPSHOT}, and archive "
+        "unfinished ones (newest checkpoints) for the next session (to commit)",
     )
     p.add_argument(
         "--plot", action="store_true", help="with --report: also draw docs/learning_{env}.png"
@@ -815,6 +867,7 @@ def main(argv=None):
         return 0
     if args.snapshot:
         print(f"{snapshot(args)} experiments written to {SNAPSHOT}")
+        print(f"{archive_unfinished(args)} unfinished experiments archived (to continue)")
         return 0
     if args.report:
         print(report(args))
