@@ -494,8 +494,15 @@ def jobs(phase: str):
 
 def worker(args) -> int:
     import ray
+    import torch
 
     from rllib_depo.tools.runner import run_experiment, unfinished
+
+    # One core per worker: the final scores run in this process, and two workers with
+    # torch's default of one thread per core each spin on each other's cores (measured:
+    # a 10-policy final scoring took over 15 min with 2 threads per worker, 0.5-3 min
+    # with training beside it). Ray gives its trial actors one thread already.
+    torch.set_num_threads(1)
 
     phase_dir = os.path.join(args.storage, args.phase)
     ray.init(
