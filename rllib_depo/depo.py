@@ -68,7 +68,8 @@ logger = logging.getLogger(__name__)
 # 0.99, lambda 0.95, clip 0.2; 64x64 tanh networks) shared with the PPO and IPPO
 # baselines (`ppo_config_like` copies them), RLlib's adaptive KL penalty (0.2, target
 # 0.01), observation normalisation, and the mechanisms the screening favoured: every
-# critic on the whole shared batch (5x the rows of its own).
+# critic on the whole shared batch (5x the rows of its own), no diversity
+# regularisation (docs/learning.md).
 DEFAULT_TRAINING = {
     "num_policies": 5,
     "train_batch_size": 2000,
@@ -140,10 +141,12 @@ def elite_and_median(member_returns) -> "tuple[int, int]":
 class DEPOConfig(PPOConfig):
     """Configuration of a DEPO algorithm; PPO's settings plus DEPO's.
 
-    Defaults are the paper's (Tables 6 and 7, Hopper column where they differ
-    per env): K=5, gamma 0.99, tau 0.005, grad clip 10, KL coefficient 1.0,
-    train batch 10,000, minibatch 1024, 20 epochs, lr 1e-4, lambda 1.0,
-    256x256 ReLU networks.
+    Defaults are the learning study's (``DEFAULT_TRAINING``, docs/design.md §2): K=5,
+    the PPO paper's MuJoCo settings (batch 2000, minibatch 64, 10 epochs, lr 3e-4,
+    gamma 0.99, lambda 0.95, clip 0.2, 64x64 tanh networks) with RLlib's adaptive KL
+    penalty (0.2, target 0.01), grad clip 10, tau 0.005, observation filter on, every
+    critic on the shared batch, diversity regularisation off. ``DEPOConfig.paper()``
+    gives the paper's (Tables 6 and 7, Hopper column; 256x256 ReLU; its mechanisms).
 
     Example:
         >>> from rllib_depo import DEPOConfig
@@ -427,7 +430,8 @@ class DEPOConfig(PPOConfig):
             tau: Polyak coefficient of the delayed-update targets, Eq. 21
                 (paper: 0.005), in (0, 1]. 1.0 makes the target the latest actor.
             use_diversity: Diversity regularisation (Sec. 3.5: diversity reward,
-                DVN, FDM fusion). False trains on the task gradient only.
+                DVN, FDM fusion). False (default; the paper: True) trains on the
+                task gradient only.
             use_dvn: Estimate diversity advantages with the Diversity Value
                 Network (paper: True). False uses the discounted diversity
                 return, which Table 4 shows has high variance.
@@ -440,8 +444,8 @@ class DEPOConfig(PPOConfig):
                 yet Table 4 shows removing normalisation drops Walker2d from
                 6179 to 1105; this project defaults to True (docs/design.md §1).
             critic_on_shared_batch: Train critic k on the whole shared batch
-                instead of the rows member k collected (default False: critic k
-                estimates v_{pi_k}, Eq. 2).
+                instead of the rows member k collected (default True; the paper:
+                False, critic k estimates v_{pi_k}, Eq. 2, from its own rows).
             aggregation: How the deployed (checkpointed) module acts at test time
                 (Eq. 6, Table 3): "average" (default; sampled actions averaged
                 when exploring, means when not), "median" / "elite" (the one
@@ -485,11 +489,11 @@ class DEPOConfig(PPOConfig):
                 returns) shrinks the actor's step. "network": member k's actor,
                 critic and DVN are each clipped to ``grad_clip`` on their own.
             **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
-                differ from PPO's: ``kl_coeff`` 1.0 (adapted per member against
-                ``kl_target`` 0.01), ``grad_clip`` 10 (applied per member),
-                ``lr`` 1e-4, ``gamma`` 0.99, ``lambda_`` 1.0,
-                ``train_batch_size`` 10000, ``minibatch_size`` 1024,
-                ``num_epochs`` 20. ``entropy_coeff`` (0) adds an entropy bonus to
+                (``DEFAULT_TRAINING``) differ from PPO's: ``kl_coeff`` 0.2
+                (adapted per member against ``kl_target`` 0.01), ``grad_clip`` 10
+                (applied per member), ``lr`` 3e-4, ``lambda_`` 0.95,
+                ``train_batch_size`` 2000, ``minibatch_size`` 64, ``num_epochs``
+                10, ``vf_clip_param`` inf. ``entropy_coeff`` (0) adds an entropy bonus to
                 the task loss.
 
         Returns:
