@@ -1,8 +1,10 @@
 # A small DEPO example that learns within minutes on a laptop CPU (README's main command).
-# InvertedPendulum-v5, K=5 members with 64x64 networks, 2,000 env steps per iteration.
-# Measured on 2 CPU cores (README's main command, 2026-12-14): the Eq. 6 ensemble's
-# deterministic evaluation return (max 1000) was 76 / 123 / 233 / 1000 after 5 / 10 / 15 / 20
-# iterations (40k env steps, 39 s), while the members' training returns were at most 367.
+# InvertedPendulum-v5, K=5 members with 64x64 networks, 2,000 env steps per iteration,
+# DEPO's defaults otherwise (DEPOConfig()).
+# Measured on 2 CPU cores (README's main command in a fresh venv, 2026-12-16): the Eq. 6
+# ensemble's deterministic evaluation return (max 1000) was 164 / 1000 / 1000 / 1000 after
+# 5 / 10 / 15 / 20 iterations (40k env steps, 400 s, most of it the 4 evaluations: 6
+# policies x 5 episodes each), while the members' training returns after 10 were at most 576.
 # tests/test_learning.py checks >= 500 within 30 iterations with these settings.
 # Run: rllib-depo train file tuned_examples/inverted-pendulum-depo.yaml
 inverted-pendulum-depo:
