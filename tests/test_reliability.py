@@ -497,7 +497,9 @@ def test_tune_restores_an_interrupted_trial_from_its_checkpoint(tmp_path):
 @pytest.mark.slow
 def test_two_learners_stay_identical_and_env_runner_follows_over_iterations(ray_session):
     config = (
-        small_depo_config(k=K, batch=600, minibatch_size=150, num_epochs=2)
+        # kl_target far below any KL an update makes: the adaptive rule must raise every
+        # coefficient each iteration (the default target may leave them in its dead band).
+        small_depo_config(k=K, batch=600, minibatch_size=150, num_epochs=2, kl_target=1e-6)
         .learners(num_learners=2, num_cpus_per_learner=1)
         .rl_module(model_config={"fcnet_hiddens": [16, 16]})
     )
