@@ -5,7 +5,7 @@
 Two sets per env, DEPO, PPO and IPPO matched within each set:
 
 - ``{env}-{depo,ppo,ippo}.yaml``: DEPO's defaults (`DEPOConfig()`: the learning
-  study's settings, README "Results") at the study's 1M-step budget, one env runner;
+  study's settings, README "Results") at the study's 1M-step budget, on 2 CPUs;
   PPO and IPPO with the same hyper-parameters, networks and observation filter.
 - ``{env}-{depo,ppo,ippo}-paper.yaml``: the paper's Tables 6 and 7 (`DEPOConfig.paper()`
   with Table 6's column for the env) at its 5e7-step budget, 10 env runners.
