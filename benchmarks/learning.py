@@ -18,7 +18,8 @@ Phases (``PHASES``):
   paper's mechanisms, each remedy alone, all remedies, all but one; PPO with and
   without its KL penalty and gradient clip (PPO's settings are chosen for PPO).
 - ``confirmation``: Hopper-v5 and Walker2d-v5, 1M env steps, seeds 0-2: DEPO with
-  the chosen defaults, DEPO with the paper's mechanisms, PPO, IPPO.
+  the chosen defaults, DEPO with the paper's mechanisms, PPO, IPPO; one experiment
+  per seed (``{env}-{variant}-seed{n}``), run seed by seed (see ``jobs``).
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
   learner in fp32 and under bf16 autocast (``learner_precision``).
 
@@ -243,14 +244,19 @@ PHASES = {
         "envs": ("Hopper", "Walker2d"),
         "steps": 1_000_000,
         "seeds": (0, 1, 2),
-        "eval_every": 50,  # iterations (100k env steps): curves only
-        "variants": ("depo", "depo-paper", "ppo", "ippo"),
+        "eval_every": 100,  # iterations (200k env steps): curves only
+        # A trial takes ~85 min here, a session fits ~3-4: one experiment per seed, run
+        # seed by seed, so each session's results are whole comparisons (DEPO's
+        # defaults against PPO on one env and seed first) rather than 3 seeds of one.
+        "per_seed": True,
+        "variants": ("depo", "ppo", "ippo", "depo-paper"),
     },
 }
 
 
-def experiment_name(env: str, variant: str) -> str:
-    return f"{env.lower()}-{variant}"
+def experiment_name(env: str, variant: str, seed=None) -> str:
+    """``{env}-{variant}``, or ``{env}-{variant}-seed{seed}`` in a per-seed phase."""
+    return f"{env.lower()}-{variant}" + ("" if seed is None else f"-seed{seed}")
 
 
 def make_config(env: str, variant: str, eval_every):
@@ -282,15 +288,15 @@ def make_config(env: str, variant: str, eval_every):
     return ppo_config_like(config) if algo == "PPO" else config
 
 
-def build_experiment(phase: str, env: str, variant: str):
+def build_experiment(phase: str, env: str, variant: str, seeds, name: str):
     from rllib_depo.tools.tuned_examples import Experiment
 
     spec = PHASES[phase]
     config = make_config(env, variant, spec["eval_every"]).to_dict()
-    config["seed"] = {"grid_search": list(spec["seeds"])}
+    config["seed"] = {"grid_search": list(seeds)}
     algo = VARIANTS[variant][0]
     return Experiment(
-        name=experiment_name(env, variant),
+        name=name,
         run=algo,
         env=f"{env}-v5",
         stop={"num_env_steps_sampled_lifetime": spec["steps"]},
@@ -488,8 +494,25 @@ def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> N
 
 
 def jobs(phase: str):
+    """``(env, variant, seeds, experiment name)`` in the order the workers take them:
+    variant by variant (each env), or in a ``per_seed`` phase seed by seed, and in each
+    seed the variants two at a time (what the two workers run together) env by env:
+    DEPO with PPO on Hopper, then on Walker2d, then the next two variants."""
     spec = PHASES[phase]
-    return [(env, v) for v in spec["variants"] for env in spec["envs"]]
+    if spec.get("per_seed"):
+        v = spec["variants"]
+        return [
+            (env, variant, (s,), experiment_name(env, variant, s))
+            for s in spec["seeds"]
+            for pair in (v[i : i + 2] for i in range(0, len(v), 2))
+            for env in spec["envs"]
+            for variant in pair
+        ]
+    return [
+        (env, v, spec["seeds"], experiment_name(env, v))
+        for v in spec["variants"]
+        for env in spec["envs"]
+    ]
 
 
 def worker(args) -> int:
@@ -512,8 +535,7 @@ def worker(args) -> int:
         log_to_driver=False,
     )
     try:
-        for env, variant in jobs(args.phase):
-            name = experiment_name(env, variant)
+        for env, variant, seeds, name in jobs(args.phase):
             exp_dir = os.path.join(phase_dir, name)
             if done(args, name) or not claim(phase_dir, name):
                 continue
@@ -521,7 +543,7 @@ def worker(args) -> int:
                 start = time.time()
                 if restore_unfinished(phase_dir, args.phase, name):
                     print(f"{name}: continuing from an earlier session's archive", flush=True)
-                exp = build_experiment(args.phase, env, variant)
+                exp = build_experiment(args.phase, env, variant, seeds, name)
                 grid = run_experiment(
                     exp,
                     storage_path=phase_dir,
@@ -572,9 +594,9 @@ def run_workers(args) -> int:
 def status(args) -> str:
     phase_dir = os.path.join(args.storage, args.phase)
     lines = []
-    for env, variant in jobs(args.phase):
-        exp_dir = os.path.join(phase_dir, experiment_name(env, variant))
-        if done(args, experiment_name(env, variant)):
+    for _, _, _, name in jobs(args.phase):
+        exp_dir = os.path.join(phase_dir, name)
+        if done(args, name):
             state = "done"
         else:
             steps = [
@@ -582,9 +604,9 @@ def status(args) -> str:
                 for t in trial_dirs(exp_dir)
             ]
             state = f"{len(steps)} trial(s) started, env steps {steps}" if steps else "not started"
-            if not steps and os.path.exists(_archive(args.phase, experiment_name(env, variant))):
+            if not steps and os.path.exists(_archive(args.phase, name)):
                 state = "unfinished in an earlier session: continues from its archive"
-        lines.append(f"{experiment_name(env, variant):32s} {state}")
+        lines.append(f"{name:38s} {state}")
     return "\n".join(lines)
 
 
@@ -810,9 +832,11 @@ def plot(args) -> None:
     for phase, spec in PHASES.items():
         for env in spec["envs"]:
             dirs = [
-                os.path.join(args.storage, phase, experiment_name(env, v)) for v in spec["variants"]
+                os.path.join(args.storage, phase, name)
+                for e, _, _, name in jobs(phase)
+                if e == env
+                and os.path.exists(os.path.join(args.storage, phase, name, "final.json"))
             ]
-            dirs = [d for d in dirs if os.path.exists(os.path.join(d, "final.json"))]
             if dirs and phase == "confirmation":
                 plot_results(
                     dirs,

@@ -331,12 +331,14 @@ def main(argv=None):
             print(f"bf16 left out: {e}", flush=True)
             args.precisions = [x for x in args.precisions if x != "bf16"]
 
-    # PPO's and DEPO's env runners are alive at once (they take turns): give Ray
-    # enough logical CPUs for both sets, whatever the cores.
+    # PPO's and every DEPO precision's env runners are alive at once (they take turns):
+    # give Ray enough logical CPUs for all the sets, whatever the cores (with one CPU
+    # short, the last algorithm's env runner never starts and the run hangs).
     runners = 2 if args.sweep else args.num_env_runners
+    algorithms = 1 + len(args.precisions)
     ray.init(
         address="local",
-        num_cpus=max(args.num_cpus, 2 * runners),
+        num_cpus=max(args.num_cpus, algorithms * runners),
         include_dashboard=False,
         log_to_driver=False,
     )
