@@ -264,8 +264,10 @@ class DEPOConfig(PPOConfig):
         Args:
             learner_precision: "fp32" (default) or "bf16": the ensemble networks'
                 forward and backward passes in the learner run under
-                ``torch.autocast(dtype=torch.bfloat16)`` (CPU with AVX512-BF16/AMX,
-                or a CUDA GPU with bf16 support); log-probs, ratios, losses,
+                ``torch.autocast(dtype=torch.bfloat16)`` (a CPU with AVX512-BF16,
+                AMX-BF16 or Arm BF16 instructions, or a CUDA GPU with bf16 support;
+                refused elsewhere, where bf16 would be emulated and slower than
+                fp32); log-probs, ratios, losses,
                 Eq. 20 fusion, clipping, Polyak averaging (Eq. 21) and Adam stay in
                 fp32 on fp32 weights. Env runners and the learner connector
                 (advantages, diversity rewards) always compute in fp32.
@@ -638,6 +640,18 @@ class DEPOConfig(PPOConfig):
                 f"learner_precision={self.learner_precision!r} is unknown: use 'fp32' or 'bf16' "
                 "(`.learners(learner_precision='bf16')`: bf16 autocast for the learner's networks)."
             )
+        elif self.learner_precision != "fp32" and self.num_learners == 0:
+            # The learner runs in this process: refuse before any env runner starts
+            # (remote learners check on their own machines when they are built).
+            import torch
+
+            from rllib_depo.torch.depo_torch_learner import check_precision
+
+            device = "cuda" if self.num_gpus_per_learner else "cpu"
+            try:
+                check_precision(self.learner_precision, torch.device(device))
+            except ValueError as e:
+                self._value_error(str(e))
         if self.observation_filter not in OBSERVATION_FILTERS:
             self._value_error(
                 f"observation_filter={self.observation_filter!r} is not supported: DEPO takes "

@@ -14,6 +14,7 @@ import torch
 from rllib_depo import DEPOConfig
 from rllib_depo.callbacks import unwrap_module
 from rllib_depo.names import ENSEMBLE_EVAL, EPISODE_RETURN_MEAN
+from rllib_depo.torch import depo_torch_learner
 
 pytestmark = pytest.mark.slow
 
@@ -25,26 +26,15 @@ def ensemble_return(algo):
     return algo.evaluate()[ENSEMBLE_EVAL][EPISODE_RETURN_MEAN]
 
 
-def _bf16_unsupported() -> str:
-    from rllib_depo.torch.depo_torch_learner import check_precision
-
-    try:
-        check_precision("bf16", torch.device("cpu"))
-    except ValueError as e:
-        return str(e)
-    return ""
-
-
-@pytest.mark.parametrize(
-    "precision",
-    [
-        "fp32",
-        pytest.param(
-            "bf16", marks=pytest.mark.skipif(bool(_bf16_unsupported()), reason="no native bf16")
-        ),
-    ],
-)
-def test_depo_ensemble_learns_inverted_pendulum(ray_session, precision):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_depo_ensemble_learns_inverted_pendulum(ray_session, monkeypatch, precision):
+    if precision == "bf16":
+        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            pytest.skip("this torch build cannot run bf16 matmuls on the CPU")
+        # Also on CPUs without bf16 instructions, which the learner refuses outside
+        # tests (emulated bf16 is slower than fp32): the learner runs in this process
+        # and emulation rounds to bf16 as the hardware does.
+        monkeypatch.setattr(depo_torch_learner, "native_bf16_cpu", lambda: True)
     config = (
         DEPOConfig()
         .environment("InvertedPendulum-v5")

@@ -21,14 +21,21 @@ from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 
 from rllib_depo import DEPOConfig, ppo_config_like
 from rllib_depo.names import MEANS
-from rllib_depo.torch.depo_torch_learner import check_precision
+from rllib_depo.torch import depo_torch_learner
+from rllib_depo.torch.depo_torch_learner import check_precision, native_bf16_cpu
 
 ENV = "Hopper-v5"
 K = 3
 
-bf16_cpu = pytest.mark.skipif(
-    not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="this CPU has no native bf16 matmuls"
-)
+
+@pytest.fixture
+def bf16_cpu(monkeypatch):
+    """bf16 on this CPU even without bf16 instructions: these tests check numbers, and
+    oneDNN's emulation rounds to bf16 as the hardware does (only slower, which is why
+    the learner refuses it outside tests: see test_native_bf16_is_read_from_the_cpu_flags)."""
+    if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        pytest.skip("this torch build cannot run bf16 matmuls on the CPU")
+    monkeypatch.setattr(depo_torch_learner, "native_bf16_cpu", lambda: True)
 
 
 def _learner(precision, hidden=64):
@@ -70,9 +77,8 @@ def _gradients(learner, episodes):
     return g_t.double(), g_d.double(), fwd, task
 
 
-@bf16_cpu
 @pytest.mark.parametrize("hidden", [64, 256])
-def test_bf16_gradients_point_where_fp32_gradients_point(episodes, hidden):
+def test_bf16_gradients_point_where_fp32_gradients_point(bf16_cpu, episodes, hidden):
     fp32, _ = _learner("fp32", hidden)
     bf16, _ = _learner("bf16", hidden)
     bf16.module.set_state(fp32.module.get_state())
@@ -91,8 +97,7 @@ def test_bf16_gradients_point_where_fp32_gradients_point(episodes, hidden):
     assert not torch.equal(a_t, b_t)
 
 
-@bf16_cpu
-def test_bf16_updates_keep_fp32_weights_and_optimizer_state(episodes):
+def test_bf16_updates_keep_fp32_weights_and_optimizer_state(bf16_cpu, episodes):
     learner, _ = _learner("bf16")
     learner.update(episodes=copy.deepcopy(episodes), num_epochs=1, minibatch_size=500)
     module = learner.module[DEFAULT_MODULE_ID].unwrapped()
@@ -115,3 +120,30 @@ def test_precision_setting_is_checked():
     # RLlib's PPO baseline stays RLlib's (fp32).
     ppo = ppo_config_like(DEPOConfig().environment(ENV).learners(learner_precision="bf16"))
     assert not hasattr(ppo, "learner_precision")
+
+
+# /proc/cpuinfo lines of three CPUs (abridged): a Sapphire Rapids Xeon (AMX), an AVX512
+# Xeon without AVX512-BF16 (where oneDNN emulates bf16, 3x slower than fp32), Graviton3.
+SAPPHIRE_RAPIDS = (
+    "flags\t\t: fpu sse avx2 avx512f avx512bw avx512_vnni avx512_bf16 amx_bf16 amx_tile\n"
+)
+AVX512_ONLY = (
+    "processor\t: 0\nflags\t\t: fpu sse avx2 avx512f avx512dq avx512cd avx512bw avx512vl\n"
+)
+GRAVITON3 = "Features\t: fp asimd atomics sve svebf16 i8mm bf16 rng\n"
+
+
+def test_native_bf16_is_read_from_the_cpu_flags(monkeypatch):
+    assert native_bf16_cpu(SAPPHIRE_RAPIDS) and native_bf16_cpu(GRAVITON3)
+    assert not native_bf16_cpu(AVX512_ONLY)
+    assert not native_bf16_cpu("") and not native_bf16_cpu("flags\t: svebf16\n")
+    # Without the instructions the learner refuses bf16 before training, saying why.
+    monkeypatch.setattr(depo_torch_learner, "native_bf16_cpu", lambda: False)
+    with pytest.raises(ValueError, match="no bf16 matrix instructions.*learner_precision='fp32'"):
+        check_precision("bf16", torch.device("cpu"))
+    with pytest.raises(ValueError, match="no bf16 matrix instructions"):
+        _learner("bf16")
+    # ... and, with the learner in this process, when the config is validated (before
+    # any env runner starts).
+    with pytest.raises(ValueError, match="no bf16 matrix instructions"):
+        DEPOConfig().environment(ENV).learners(learner_precision="bf16").validate()
