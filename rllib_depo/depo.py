@@ -536,6 +536,8 @@ class DEPOConfig(PPOConfig):
             "num_policies": self.num_policies,
             "aggregation": self.aggregation,
             "bounded_diversity": self.bounded_diversity,
+            # The DVN's values enter the loss only with both (Eq. 19's advantages).
+            "train_dvn": bool(self.use_diversity and self.use_dvn),
             "normalize_actions": self.normalize_actions,
             "fcnet_hiddens": list(DEFAULT_HIDDENS),
             "fcnet_activation": DEFAULT_ACTIVATION,

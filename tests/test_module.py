@@ -228,3 +228,18 @@ def test_configured_aggregation_is_what_inference_uses():
     np.testing.assert_allclose(out[:, :2], ref, rtol=1e-5, atol=1e-6)
     # Exploring in training mode still routes sub-env j to member j mod K.
     assert m.forward_exploration({Columns.OBS: obs})[MEMBER_INDEX_COLUMN].tolist() == [0, 1, 2]
+
+
+def test_forward_train_runs_the_dvns_only_where_the_loss_uses_them():
+    from rllib_depo import DEPOConfig, IPPOConfig
+
+    obs = obs_batch(6)
+    full = make_module(k=3).forward_train({Columns.OBS: obs})
+    lean = make_module(k=3, train_dvn=False).forward_train({Columns.OBS: obs})
+    assert DVN_VALUES not in lean and DVN_VALUES in full
+    assert torch.equal(lean[MEANS], full[MEANS])  # same seed, same weights
+    # DEPOConfig sets it from the settings the loss reads (use_diversity, use_dvn).
+    assert DEPOConfig().model_config["train_dvn"] is False  # defaults: no diversity
+    assert DEPOConfig.paper().model_config["train_dvn"] is True
+    assert DEPOConfig.paper().training(use_dvn=False).model_config["train_dvn"] is False
+    assert IPPOConfig().model_config["train_dvn"] is False

@@ -69,7 +69,8 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
 
     model_config keys: ``num_policies`` (K), ``fcnet_hiddens`` and
     ``fcnet_activation`` (RLlib's keys; DEPO defaults to the paper's 256x256
-    ReLU), ``initial_log_std`` (0.0).
+    ReLU), ``initial_log_std`` (0.0), ``train_dvn`` (True: ``forward_train`` runs the
+    DVNs; DEPOConfig sets it False where the loss does not use them).
     """
 
     @override(RLModule)
@@ -114,6 +115,9 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         self.register_buffer(
             "action_high", torch.as_tensor(high, dtype=torch.float32), persistent=False
         )
+        # Whether forward_train runs the DVNs (False where the loss has no use for
+        # them: use_diversity or use_dvn off). They exist either way (same state).
+        self.train_dvn = bool(cfg.get("train_dvn", True))
         self.aggregation = cfg.get("aggregation", "average")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation={self.aggregation!r} is not one of {AGGREGATIONS}.")
@@ -252,13 +256,12 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
 
     @override(RLModule)
     def _forward_train(self, batch: Dict[str, Any], **kwargs) -> Dict[str, Any]:
-        """All K actors and DVNs on every row of the (shared) batch."""
+        """All K actors and (``train_dvn``) DVNs on every row of the (shared) batch."""
         obs = batch[Columns.OBS].float()
-        return {
-            MEANS: self.actor(obs),
-            LOG_STD: self.log_std,
-            DVN_VALUES: self.dvn(obs).squeeze(-1),
-        }
+        out = {MEANS: self.actor(obs), LOG_STD: self.log_std}
+        if self.train_dvn:
+            out[DVN_VALUES] = self.dvn(obs).squeeze(-1)
+        return out
 
     # ---- ValueFunctionAPI -----------------------------------------------------
 
