@@ -21,7 +21,8 @@ Phases (``PHASES``):
   the chosen defaults, DEPO with the paper's mechanisms, PPO, IPPO; one experiment
   per seed (``{env}-{variant}-seed{n}``), run seed by seed (see ``jobs``).
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
-  learner in fp32 and under bf16 autocast (``learner_precision``).
+  learner in fp32 and under bf16 autocast (``learner_precision``). Needs a CPU with
+  bf16 instructions (AVX512-BF16 / AMX): elsewhere DEPO refuses bf16 before training.
 
 All variants share ``BASE``: the PPO paper's MuJoCo settings (Schulman et al.
 2017, Table 3: 2048-step batches, here 2000 = 5 env copies x 400, Adam 3e-4,
