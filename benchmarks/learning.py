@@ -38,6 +38,7 @@ edits cannot reach running workers.
 
     python benchmarks/learning.py --phase screening --workers 2     # run / resume
     python benchmarks/learning.py --phase screening --status        # what is done
+    python benchmarks/learning.py --phase screening --variants depo-obs-nodiv-sc-ppoclip
     python benchmarks/learning.py --report                          # docs/learning.*
 
 Final scores: each trial's last checkpoint (at the budget), evaluated with
@@ -537,6 +538,8 @@ def worker(args) -> int:
     )
     try:
         for env, variant, seeds, name in jobs(args.phase):
+            if args.variants and variant not in args.variants:
+                continue
             exp_dir = os.path.join(phase_dir, name)
             if done(args, name) or not claim(phase_dir, name):
                 continue
@@ -587,6 +590,8 @@ def run_workers(args) -> int:
             "--final-episodes",
             str(args.final_episodes),
         ]
+        if args.variants:
+            cmd += ["--variants", *args.variants]
         procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT))
         time.sleep(5)  # let the first claim its experiment before the next starts
     return max(p.wait() for p in procs)
@@ -890,7 +895,19 @@ def main(argv=None):
     p.add_argument(
         "--storage", default=DEFAULT_STORAGE, help=f"results folder (default {DEFAULT_STORAGE})"
     )
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        metavar="VARIANT",
+        help="run only these of the phase's variants (in the phase's order); default all",
+    )
     args = p.parse_args(argv)
+    unknown = sorted(set(args.variants or ()) - set(PHASES[args.phase]["variants"]))
+    if unknown:
+        p.error(
+            f"--variants {unknown} are not in phase {args.phase!r}: it has "
+            f"{list(PHASES[args.phase]['variants'])}"
+        )
     if args.status:
         print(status(args))
         return 0
