@@ -660,6 +660,13 @@ class DEPOConfig(PPOConfig):
                 f"one of {OBSERVATION_FILTERS} (RLlib's MeanStdFilter connector), or add your own "
                 "env-to-module connector with `.env_runners(env_to_module_connector=...)`."
             )
+        user_model = self._model_config if isinstance(self._model_config, dict) else {}
+        if user_model.get("train_dvn") is False and self.use_diversity and self.use_dvn:
+            self._value_error(
+                "model_config['train_dvn']=False leaves the DVNs out of forward_train, but "
+                "use_diversity=True and use_dvn=True train them (Eq. 19's advantages). Leave "
+                "train_dvn unset: DEPOConfig derives it from use_diversity and use_dvn."
+            )
         if not self.use_diversity:
             for name, default in (
                 ("fusion", "bisector"),

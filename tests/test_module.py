@@ -243,3 +243,7 @@ def test_forward_train_runs_the_dvns_only_where_the_loss_uses_them():
     assert DEPOConfig.paper().model_config["train_dvn"] is True
     assert DEPOConfig.paper().training(use_dvn=False).model_config["train_dvn"] is False
     assert IPPOConfig().model_config["train_dvn"] is False
+    # A model_config that contradicts the loss is refused before anything is built.
+    bad = DEPOConfig.paper().environment("Pendulum-v1").rl_module(model_config={"train_dvn": False})
+    with pytest.raises(ValueError, match="train_dvn.*use_diversity=True"):
+        bad.validate()
