@@ -1,5 +1,7 @@
 """Shared helpers: an independent numpy forward pass of one ensemble member, configs, Ray."""
 
+import glob
+import json
 import os
 import signal
 import subprocess
@@ -72,20 +74,47 @@ def checkpoint_dirs(exp_dir):
     return found
 
 
-def kill_after_checkpoints(cmd, exp_dir, n, timeout=300, **env):
+def tune_state_checkpoint_index(exp_dir):
+    """The lowest checkpoint index that Tune's newest experiment state on disk registers
+    for its trials (-1: none, or no trial, or the file is being written)."""
+    from ray.tune.experiment.trial import Trial
+
+    states = sorted(glob.glob(os.path.join(exp_dir, "experiment_state-*.json")))
+    try:
+        with open(states[-1]) as f:
+            trial_data = json.load(f)["trial_data"]
+        indices = [
+            Trial.from_json_state(t, stub=True).storage.current_checkpoint_index
+            for t, _ in trial_data
+        ]
+    except Exception:  # no state yet, or one Tune is writing
+        return -1
+    return min(indices, default=-1)
+
+
+def kill_after_checkpoints(cmd, exp_dir, n, timeout=300, known_to_tune=False, **env):
     """Runs ``cmd`` (own process group) until ``exp_dir`` holds ``n`` checkpoints, then
     SIGKILLs the group (driver and its Ray) as a crash would; returns its output.
 
-    Tune's experiment state is saved on every step (TUNE_GLOBAL_CHECKPOINT_S=0) so
-    it knows the checkpoints at the moment of the kill.
+    Tune's experiment state is saved on every step (TUNE_GLOBAL_CHECKPOINT_S=0), but
+    Tune copies it to storage in the background, so the state on disk can lag the
+    checkpoints (even predate the trial). ``known_to_tune``: also wait until the state
+    on disk registers the ``n``-th checkpoint, so the restore can continue from it.
     """
     proc = spawn(cmd, TUNE_GLOBAL_CHECKPOINT_S="0", **env)
+
+    def waiting():
+        if len(checkpoint_dirs(exp_dir)) < n:
+            return True
+        return known_to_tune and tune_state_checkpoint_index(exp_dir) < n - 1
+
     try:
         deadline = time.time() + timeout
-        while len(checkpoint_dirs(exp_dir)) < n and proc.poll() is None and time.time() < deadline:
+        while waiting() and proc.poll() is None and time.time() < deadline:
             time.sleep(0.2)
         still_running = proc.poll() is None
         found = len(checkpoint_dirs(exp_dir))
+        registered = tune_state_checkpoint_index(exp_dir) + 1
         time.sleep(0.5)  # let Tune record the checkpoint in its experiment state
     finally:
         if proc.poll() is None:
@@ -93,6 +122,9 @@ def kill_after_checkpoints(cmd, exp_dir, n, timeout=300, **env):
         out, _ = proc.communicate()
     assert still_running, "the run ended before it could be interrupted:\n" + out[-5000:]
     assert found >= n, f"no {n} checkpoints within {timeout} s:\n" + out[-5000:]
+    assert registered >= n or not known_to_tune, (
+        f"Tune's state on disk registered {registered} of {found} checkpoints within {timeout} s"
+    )
     return out
 
 

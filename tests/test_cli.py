@@ -281,7 +281,19 @@ def test_resume_continues_a_killed_training_run_from_its_checkpoint(tmp_path):
         # Killed while Tune wrote its state: said plainly, and the restart does not hang.
         assert "restarts every trial of this experiment from iteration 1" in out
         return
-    (trial,) = glob.glob(str(exp_dir / "DEPO_*"))
+    trials = glob.glob(str(exp_dir / "DEPO_*"))
+    if "is not in Tune's experiment state" in out:
+        # Tune's state on disk predated the trial (its background sync was cut by the kill):
+        # said plainly; the killed trial's folder and checkpoints are kept, a new one runs.
+        note = next(l for l in out.splitlines() if "is not in Tune's experiment state" in l)
+        (old,) = [t for t in trials if os.path.basename(t) in note]
+        assert len(trials) == 2 and len(checkpoint_dirs(old)) == killed_at, trials
+        (trial,) = [t for t in trials if t != old]
+        with open(os.path.join(trial, "result.json")) as f:
+            rows = [json.loads(l) for l in f if l.strip()]
+        assert [r["training_iteration"] for r in rows] == [1, 2, 3, 4], rows
+        return
+    (trial,) = trials
     with open(os.path.join(trial, "result.json")) as f:
         rows = [json.loads(l) for l in f if l.strip()]
     restarts = [r["training_iteration"] for r in rows if r["iterations_since_restore"] == 1]
@@ -334,6 +346,15 @@ def test_resume_says_which_checkpoint_a_trial_continues_from_when_tunes_state_is
         json.dump(state, f, cls=TuneFunctionEncoder)
     (note,) = check_resume_state(str(exp_dir))
     assert "restarts from iteration 1" in note
+    # Tune's newest state predates the trial (Tune syncs it in the background; a kill can
+    # leave the first one): Tune would start the trial again in a new folder, and says so.
+    state["trial_data"] = []
+    with open(state_file, "w") as f:
+        json.dump(state, f, cls=TuneFunctionEncoder)
+    (note,) = check_resume_state(str(exp_dir))
+    name = os.path.basename(trial_dir)
+    assert f"trial folder {name}" in note and "is not in Tune's experiment state" in note, note
+    assert os.path.join(trial_dir, "checkpoint_000001") in note  # the newest, to continue from
 
 
 @pytest.mark.slow

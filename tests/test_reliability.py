@@ -467,7 +467,9 @@ def test_tune_restores_an_interrupted_trial_from_its_checkpoint(tmp_path):
     # their own local Ray, as a user resuming after a crash would: the restore
     # must not wait on resources held by this process's session.
     exp_dir = tmp_path / "interrupted"
-    out = kill_after_checkpoints([sys.executable, "-c", TUNE_RUN, str(tmp_path)], exp_dir, 2)
+    out = kill_after_checkpoints(
+        [sys.executable, "-c", TUNE_RUN, str(tmp_path)], exp_dir, 2, known_to_tune=True
+    )
     assert "TUNE_FINISHED" not in out
     interrupted_at = len(checkpoint_dirs(exp_dir))
     assert interrupted_at < 4
@@ -482,12 +484,14 @@ def test_tune_restores_an_interrupted_trial_from_its_checkpoint(tmp_path):
     resumed = [
         r for r in rows if r["iterations_since_restore"] == 1 and r["training_iteration"] > 1
     ]
-    # The restored trial went on from a checkpoint (iteration >= 2), not from 1.
-    assert resumed, [(r["training_iteration"], r["iterations_since_restore"]) for r in rows]
-    assert [r["training_iteration"] for r in rows if r["iterations_since_restore"] == 1].count(
-        1
-    ) == 1
-    assert rows[-1]["training_iteration"] == 4
+    # The restored trial went on from a checkpoint (iteration >= 2), not from 1, and ran
+    # each later iteration once. (The killed run's own rows may be cut short: Tune copies
+    # result.json to storage in the background, and the kill can land mid-copy.)
+    its = [(r["training_iteration"], r["iterations_since_restore"]) for r in rows]
+    assert resumed and [r["training_iteration"] for r in rows].count(1) <= 1, its
+    restore = max(i for i, r in enumerate(rows) if r["iterations_since_restore"] == 1)
+    after = [r["training_iteration"] for r in rows[restore:]]
+    assert after[0] >= 2 and after == list(range(after[0], 5)), its
 
 
 # ---- 5. Two learners over several iterations -----------------------------------

@@ -256,7 +256,10 @@ def check_resume_state(exp_dir: str) -> List[str]:
     older readable one exists, so Tune restores from that instead of restarting.
     For every trial whose newest complete checkpoint on disk is newer than the one
     Tune's state knows, says which checkpoint the trial continues from (or that it
-    restarts from iteration 1) and why.
+    restarts from iteration 1) and why; for every trial folder with checkpoints that
+    Tune's state does not know at all (Tune syncs its state to storage in the
+    background, so a kill can leave an older state that predates the trial), says that
+    Tune starts it again in a new folder and how to continue from the kept checkpoint.
     """
     from ray.tune.experiment.trial import Trial
 
@@ -290,12 +293,14 @@ def check_resume_state(exp_dir: str) -> List[str]:
             )
         )
         return notes
+    known_dirs = set()
     for trial_json, _ in state.get("trial_data", []):
         try:
             trial = Trial.from_json_state(trial_json, stub=True)
         except Exception:
             continue
         name = trial.storage.trial_dir_name
+        known_dirs.add(name)
         known = trial.storage.current_checkpoint_index
         newest = max((_checkpoint_index(c) for c in on_disk.get(name, [])), default=-1)
         if newest > known:
@@ -308,6 +313,15 @@ def check_resume_state(exp_dir: str) -> List[str]:
                 f"trial {trial.trial_id} {start}: Tune saved its state before checkpoint_{newest:06d} was "
                 "registered (the run was killed right after writing it), and Tune restores only "
                 "checkpoints its state knows."
+            )
+    for name, ckpts in on_disk.items():
+        if ckpts and name not in known_dirs:
+            notes.append(
+                f"trial folder {name} (newest checkpoint {ckpts[-1]}) is not in Tune's experiment "
+                "state (Tune's newest state on disk predates the trial: the run was killed before the "
+                "next save reached the disk), so Tune does not continue it and starts the trial again "
+                f"from iteration 1 in a new folder; {name} is kept. To continue from its checkpoint "
+                f"outside Tune: Algorithm.from_checkpoint('{os.path.join(exp_dir, name, ckpts[-1])}')."
             )
     return notes
 
