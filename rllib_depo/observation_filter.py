@@ -14,7 +14,7 @@ env runners only apply the statistics RLlib syncs to them from training
 part of every env runner's state, hence of checkpoints and exact resume.
 """
 
-from typing import Any, Callable, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 # Observations are clipped to +-10 standard deviations (RLlib's and SB3's default).
 CLIP_BY_VALUE = 10.0
@@ -73,12 +73,33 @@ def install_mean_std_filter(config):
     config.env_runners(env_to_module_connector=MeanStdFilterConnector(inner, update_stats=True))
     overrides = config.evaluation_config
     if overrides is None or isinstance(overrides, dict):
-        overrides = dict(overrides or {})
-        # (update_from_dict sets attributes by name: the private one is the setting.)
-        overrides["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=False)
-        config.evaluation(evaluation_config=overrides)
+        config.evaluation(evaluation_config=_frozen_in_evaluation(overrides, inner))
     else:  # an AlgorithmConfig given as evaluation_config
         overrides.env_runners(
             env_to_module_connector=MeanStdFilterConnector(inner, update_stats=False)
         )
     return config
+
+
+def mean_std_filter_settings(settings: Dict[str, Any]) -> Dict[str, Any]:
+    """`install_mean_std_filter` for a settings dict (a YAML tuned example's config, which
+    may hold Tune search spaces and so cannot become a config object): a new dict.
+
+    Reads the user's connector under RLlib's name or the attribute name; installing
+    twice does nothing more.
+    """
+    inner = settings.get("_env_to_module_connector", settings.get("env_to_module_connector"))
+    if isinstance(inner, MeanStdFilterConnector):
+        return dict(settings)
+    out = {k: v for k, v in settings.items() if k != "env_to_module_connector"}
+    out["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=True)
+    out["evaluation_config"] = _frozen_in_evaluation(settings.get("evaluation_config"), inner)
+    return out
+
+
+def _frozen_in_evaluation(overrides: Optional[Dict[str, Any]], inner) -> Dict[str, Any]:
+    """Evaluation overrides (a dict) with the filter frozen after ``inner``'s pieces."""
+    overrides = dict(overrides or {})
+    # (update_from_dict sets attributes by name: the private one is the setting.)
+    overrides["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=False)
+    return overrides

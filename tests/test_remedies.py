@@ -303,6 +303,33 @@ def test_mean_std_filter_updates_in_training_and_is_frozen_in_evaluation():
     assert _filter_pieces(off) == [] and _filter_pieces(ppo_config_like(off)) == []
 
 
+def test_a_settings_dict_gets_the_filter_once_after_the_users_pieces():
+    """The YAML path (a settings dict, `mean_std_filter_settings`) builds the same
+    pipelines as `install_mean_std_filter`: the user's piece first, then the filter,
+    updating in training and frozen in evaluation; the user's evaluation overrides kept."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.connectors.env_to_module import FlattenObservations
+
+    from rllib_depo.observation_filter import mean_std_filter_settings
+
+    def user_pieces(env=None, spaces=None, device=None):
+        return [FlattenObservations()]
+
+    settings = {"env_to_module_connector": user_pieces, "evaluation_config": {"explore": False}}
+    once = mean_std_filter_settings(settings)
+    assert mean_std_filter_settings(once) == once  # installing twice adds nothing
+    assert "env_to_module_connector" in settings  # the user's dict is not changed
+    ppo = PPOConfig().environment(ENV).update_from_dict(once)
+    evaluation = ppo.get_evaluation_config_object()
+    assert evaluation.explore is False
+    env = gym.vector.SyncVectorEnv([lambda: gym.make(ENV)])
+    for config, updating in ((ppo, True), (evaluation, False)):
+        names = [type(c).__name__ for c in config.build_env_to_module_connector(env=env).connectors]
+        assert names.count("FlattenObservations") == 1 and names.count("MeanStdFilter") == 1, names
+        assert names.index("FlattenObservations") < names.index("MeanStdFilter"), names
+        assert _filter_pieces(config) == [("MeanStdFilter", updating)]
+
+
 def _filter_count(env_runner):
     (piece,) = [
         c for c in env_runner._env_to_module.connectors if type(c).__name__ == "MeanStdFilter"

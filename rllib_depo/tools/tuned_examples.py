@@ -335,17 +335,11 @@ def with_observation_filter(trainable, config: Dict[str, Any]) -> Dict[str, Any]
     stack (all but DEPO and IPPO): RLlib's MeanStdFilter connector put into the config
     (updating in training, frozen in evaluation), as old RLlib tuned examples meant."""
     from rllib_depo.depo import DEPO
-    from rllib_depo.observation_filter import MeanStdFilterConnector
+    from rllib_depo.observation_filter import mean_std_filter_settings
 
     if issubclass(trainable, DEPO) or config.get("observation_filter") != "MeanStdFilter":
         return config
-    config = dict(config)
-    inner = config.get("env_to_module_connector")
-    config["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=True)
-    evaluation = dict(config.get("evaluation_config") or {})
-    evaluation["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=False)
-    config["evaluation_config"] = evaluation
-    return config
+    return mean_std_filter_settings(config)
 
 
 def check_env_exists(env) -> None:
