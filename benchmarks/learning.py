@@ -366,26 +366,35 @@ def _last_result(trial_dir: str) -> dict:
     return last
 
 
-def final_scores(trial_dir: str, episodes: int) -> dict:
-    """The last checkpoint's scores: every member and aggregation (DEPO, IPPO) or the
-    policy (PPO), ``episodes`` deterministic episodes each on one env copy."""
+def final_scores(trial_dir: str, episodes: int, checkpoint=None) -> dict:
+    """The scores of checkpoint ``checkpoint`` (default: the trial's last): every member
+    and aggregation (DEPO, IPPO) or the policy (PPO), ``episodes`` deterministic
+    episodes each on one env copy, and each policy's per-episode returns.
+
+    Every policy meets the same start states: the runner reseeds its env (seed 10000)
+    at each ``sample(num_episodes=...)``, so the i-th episode of every policy starts
+    alike and policies can be compared episode by episode (paired)."""
     from rllib_depo.names import AGGREGATIONS, EVAL_AGGREGATIONS
     from rllib_depo.tools.evaluation import CheckpointPolicy
 
-    ckpt = sorted(glob.glob(os.path.join(trial_dir, "checkpoint_*")))[-1]
+    ckpts = sorted(glob.glob(os.path.join(trial_dir, "checkpoint_*")))
+    ckpt = os.path.join(trial_dir, checkpoint) if checkpoint else ckpts[-1]
     policy = CheckpointPolicy(ckpt, seed=10_000)  # evaluation episodes unseen in training
     try:
         if policy.is_depo:
-            runs = policy.select_members(episodes)
-            scores = {r.policy: r.mean for r in runs}
+            runs = {r.policy: r for r in policy.select_members(episodes)}
             for agg, name in zip(AGGREGATIONS, EVAL_AGGREGATIONS):
-                scores[name] = policy.run(episodes, aggregation=agg).mean
-            scores[EXECUTED] = executed_ensemble(policy, episodes)
+                runs[name] = policy.run(episodes, aggregation=agg)
+            runs[EXECUTED] = executed_ensemble(policy, episodes)
         else:
-            scores = {"policy": policy.run(episodes).mean}
+            runs = {"policy": policy.run(episodes)}
     finally:
         policy.close()
-    return {"checkpoint": os.path.basename(ckpt), "scores": scores}
+    return {
+        "checkpoint": os.path.basename(ckpt),
+        "scores": {k: r.mean for k, r in runs.items()},
+        EPISODES: {k: [round(x, 3) for x in r.returns] for k, r in runs.items()},
+    }
 
 
 # Eq. 6 over the actions members would execute (means clipped to the action bounds):
@@ -396,38 +405,55 @@ def final_scores(trial_dir: str, episodes: int) -> dict:
 EXECUTED = "ensemble_executed"
 
 
-def executed_ensemble(policy, episodes: int) -> float:
+# Each policy's per-episode returns (the i-th episodes start alike, see final_scores).
+EPISODES = "episode_returns"
+
+
+def executed_ensemble(policy, episodes: int):
     module = policy.module
     before = module.bounded_diversity
     module.bounded_diversity = True
     try:
-        return policy.run(episodes, aggregation="average").mean
+        return policy.run(episodes, aggregation="average")
     finally:
         module.bounded_diversity = before
 
 
-def add_executed_ensemble(args) -> int:
-    """Adds the EXECUTED score to finished experiments scored before it existed."""
-    from rllib_depo.tools.evaluation import CheckpointPolicy
-
+def add_episode_returns(args) -> int:
+    """Rescores the finished experiments of ``--phase`` (``--variants``) whose rows lack
+    EPISODES (or EXECUTED) from the checkpoint each row names, and fills them in. Final
+    scoring is deterministic (same checkpoint, same env seed), so the rescored means must
+    equal the recorded ones: a mismatch stops with an error rather than mix two
+    evaluations in one row."""
     count = 0
-    for path in sorted(glob.glob(os.path.join(args.storage, "*", "*", "final.json"))):
+    names = [n for _, v, _, n in jobs(args.phase) if v in (args.variants or (v,))]
+    for name in names:
+        path = os.path.join(args.storage, args.phase, name, "final.json")
+        if not os.path.exists(path):
+            continue
         with open(path) as f:
             final = json.load(f)
         changed = False
         for r, t in zip(final["rows"], trial_dirs(os.path.dirname(path))):
-            if r["algo"] == "PPO" or r.get(EXECUTED) is not None:
+            if r.get(EPISODES) is not None and (r["algo"] == "PPO" or r.get(EXECUTED) is not None):
                 continue
-            ckpt = os.path.join(t, r["checkpoint"])
-            policy = CheckpointPolicy(ckpt, seed=10_000)
-            try:
-                r[EXECUTED] = executed_ensemble(policy, final["episodes"])
-            finally:
-                policy.close()
+            scored = final_scores(t, final["episodes"], checkpoint=r["checkpoint"])
+            for k, v in scored["scores"].items():
+                old = (
+                    r["members"][int(k[len("member_") :])] if k.startswith("member_") else r.get(k)
+                )
+                if old is not None and abs(old - v) > 1e-6 * max(1.0, abs(old)):
+                    raise SystemExit(
+                        f"{path} seed {r['seed']}: rescoring {k} gave {v!r}, the row has "
+                        f"{old!r}; final scoring is not reproducible here, not mixing them."
+                    )
+            if r["algo"] != "PPO":
+                r[EXECUTED] = scored["scores"][EXECUTED]
+            r[EPISODES] = scored[EPISODES]
             changed = True
             count += 1
             print(
-                f"{os.path.basename(os.path.dirname(path))} seed {r['seed']}: {EXECUTED} {r[EXECUTED]:.0f}",
+                f"{os.path.basename(os.path.dirname(path))} seed {r['seed']}: rescored, same means",
                 flush=True,
             )
         if changed:
@@ -480,6 +506,7 @@ def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> N
             scored["scores"],
         )
         r["checkpoint"] = scored["checkpoint"]
+        r[EPISODES] = scored[EPISODES]
         r["code"] = CODE_VERSION
         r["train_time_s"] = round(float(last.get("time_total_s", 0.0)), 1)
         r["eval_time_s"] = round(time.time() - start, 1)
@@ -789,6 +816,58 @@ def table(rows, phase: str) -> str:
     return "\n".join(out)
 
 
+def _mean_se(xs):
+    """Mean and standard error (sample std / sqrt(n)) of per-episode values."""
+    n = len(xs)
+    m = sum(xs) / n
+    se = math.sqrt(sum((x - m) ** 2 for x in xs) / (n - 1) / n) if n > 1 else float("nan")
+    return m, se
+
+
+def paired_table(rows, phase: str) -> str:
+    """Per trial, from the per-episode returns (EPISODES): every policy of a checkpoint,
+    and PPO's of the same seed, met the same start states (see final_scores), so the
+    differences are taken episode by episode; +- is one standard error over episodes."""
+    sel = [r for r in rows if r["phase"] == phase and r.get(EPISODES)]
+    if not sel:
+        return ""
+    ppo = {(r["env"], r["seed"]): r[EPISODES]["policy"] for r in sel if r["algo"] == "PPO"}
+
+    def fmt(xs):
+        m, se = _mean_se(xs)
+        return f"{m:.0f} +- {se:.0f}"
+
+    def diff(a, b):
+        return fmt([x - y for x, y in zip(a, b)])
+
+    out = [
+        "| env | variant | seed | ensemble (PPO: policy) | best member | "
+        "ensemble - best member | ensemble - mean member | episodes ensemble >= best member "
+        "| ensemble - PPO, same seed |",
+        "|" + " --- |" * 9,
+    ]
+    for r in sorted(sel, key=lambda r: (r["env"], r["seed"], r["preset"])):
+        ep = r[EPISODES]
+        base = ppo.get((r["env"], r["seed"]))
+        if r["algo"] == "PPO":
+            out.append(
+                f"| {r['env']} | {r['preset']} | {r['seed']} | {fmt(ep['policy'])} "
+                "| n/a | n/a | n/a | n/a | n/a |"
+            )
+            continue
+        members = sorted((k for k in ep if k.startswith("member_")), key=lambda k: int(k[7:]))
+        best = max(members, key=lambda k: sum(ep[k]))
+        ens = ep["ensemble"]
+        mean_member = [sum(ep[k][i] for k in members) / len(members) for i in range(len(ens))]
+        wins = sum(e >= b for e, b in zip(ens, ep[best]))
+        out.append(
+            f"| {r['env']} | {r['preset']} | {r['seed']} | {fmt(ens)} | {best}: {fmt(ep[best])} "
+            f"| {diff(ens, ep[best])} | {diff(ens, mean_member)} | {wins} of {len(ens)} "
+            f"| {diff(ens, base) if base else 'n/a'} |"
+        )
+    return "\n".join(out)
+
+
 def report(args) -> str:
     rows = load_rows(args.storage)
     os.makedirs(DOCS, exist_ok=True)
@@ -807,6 +886,17 @@ def report(args) -> str:
                 "",
                 table(rows, phase),
             ]
+            paired = paired_table(rows, phase)
+            if paired:
+                parts += [
+                    "",
+                    "Per trial, episode by episode (every policy of a trial, and PPO of the "
+                    "same seed, met the same 10 start states; +- one standard error over "
+                    "episodes; the best member is the one with the highest mean on these "
+                    "same episodes, so it is the max of K noisy scores):",
+                    "",
+                    paired,
+                ]
     text = "\n".join(parts) + "\n"
     os.makedirs(args.storage, exist_ok=True)
     with open(os.path.join(args.storage, "tables.md"), "w") as f:
@@ -870,9 +960,10 @@ def main(argv=None):
         help="write docs/learning.json and the tables; train nothing",
     )
     p.add_argument(
-        "--add-executed-ensemble",
+        "--add-episode-returns",
         action="store_true",
-        help=f"score {EXECUTED} for finished experiments that lack it",
+        help=f"rescore finished experiments' rows that lack {EPISODES} (or {EXECUTED}) and "
+        "fill them in (stops if a rescored mean differs from the recorded one)",
     )
     p.add_argument(
         "--snapshot",
@@ -911,8 +1002,8 @@ def main(argv=None):
     if args.status:
         print(status(args))
         return 0
-    if args.add_executed_ensemble:
-        print(f"{add_executed_ensemble(args)} trials scored")
+    if args.add_episode_returns:
+        print(f"{add_episode_returns(args)} trials rescored")
         return 0
     if args.snapshot:
         print(f"{snapshot(args)} experiments written to {SNAPSHOT}")
