@@ -10,7 +10,9 @@ of ``docs/learning.md`` (between its markers; the analysis around them is writte
 hand), ``--plot`` into curves. ``--snapshot`` (run it, and commit, at every stop) copies
 finished experiments' scores and curves into ``benchmarks/study/`` and archives the
 unfinished ones there (checkpoints and Tune's state, a few MB each): a later session,
-even on a fresh checkout, skips the former and continues the latter.
+even on a fresh checkout, skips the former and continues the latter. In the
+confirmation it also keeps each finished trial's scored checkpoint
+(``benchmarks/study/confirmation/final/``), so the trained policies can be scored again.
 
 Phases (``PHASES``):
 
@@ -252,6 +254,8 @@ PHASES = {
         # defaults against PPO on one env and seed first) rather than 3 seeds of one.
         "per_seed": True,
         "variants": ("depo", "ppo", "ippo", "depo-paper"),
+        # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
+        "keep_final_checkpoints": True,
     },
 }
 
@@ -705,8 +709,36 @@ def snapshot(args) -> int:
                 json.dump(final, f, separators=(",", ":"))
             with contextlib.suppress(FileNotFoundError):
                 os.remove(_archive(phase, os.path.basename(exp_dir)))
+            if PHASES[phase].get("keep_final_checkpoints"):
+                archive_final(phase, exp_dir, final["rows"])
             count += 1
     return count
+
+
+def _final_archive(phase: str, name: str) -> str:
+    return os.path.join(SNAPSHOT, phase, "final", name + ".tar.gz")
+
+
+def archive_final(phase: str, exp_dir: str, rows) -> bool:
+    """Packs the checkpoint each row was scored from (and the trial's params.json) into
+    ``benchmarks/study/{phase}/final/{name}.tar.gz``, once: the study's trained policies
+    outlive the storage, so a later session can score them again (unpack, then
+    ``rllib-depo evaluate {trial}/{checkpoint}``; the row names the checkpoint)."""
+    import tarfile
+
+    name = os.path.basename(exp_dir)
+    path = _final_archive(phase, name)
+    if os.path.exists(path):
+        return False
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with tarfile.open(path + ".part", "w:gz") as tar:
+        for r, t in zip(rows, trial_dirs(exp_dir)):
+            for part in (r["checkpoint"], "params.json"):
+                tar.add(
+                    os.path.join(t, part), arcname=os.path.join(name, os.path.basename(t), part)
+                )
+    os.replace(path + ".part", path)
+    return True
 
 
 # Unfinished experiments travel to the next session as archives (`--snapshot`): their
