@@ -398,6 +398,7 @@ def final_scores(trial_dir: str, episodes: int, checkpoint=None) -> dict:
         "checkpoint": os.path.basename(ckpt),
         "scores": {k: r.mean for k, r in runs.items()},
         EPISODES: {k: [round(x, 3) for x in r.returns] for k, r in runs.items()},
+        LENGTHS: {k: r.lengths for k, r in runs.items()},
     }
 
 
@@ -409,8 +410,9 @@ def final_scores(trial_dir: str, episodes: int, checkpoint=None) -> dict:
 EXECUTED = "ensemble_executed"
 
 
-# Each policy's per-episode returns (the i-th episodes start alike, see final_scores).
-EPISODES = "episode_returns"
+# Each policy's per-episode returns and lengths (the i-th episodes start alike, see
+# final_scores).
+EPISODES, LENGTHS = "episode_returns", "episode_lengths"
 
 
 def executed_ensemble(policy, episodes: int):
@@ -453,7 +455,7 @@ def add_episode_returns(args) -> int:
                     )
             if r["algo"] != "PPO":
                 r[EXECUTED] = scored["scores"][EXECUTED]
-            r[EPISODES] = scored[EPISODES]
+            r[EPISODES], r[LENGTHS] = scored[EPISODES], scored[LENGTHS]
             changed = True
             count += 1
             print(
@@ -510,7 +512,7 @@ def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> N
             scored["scores"],
         )
         r["checkpoint"] = scored["checkpoint"]
-        r[EPISODES] = scored[EPISODES]
+        r[EPISODES], r[LENGTHS] = scored[EPISODES], scored[LENGTHS]
         r["code"] = CODE_VERSION
         r["train_time_s"] = round(float(last.get("time_total_s", 0.0)), 1)
         r["eval_time_s"] = round(time.time() - start, 1)
