@@ -21,6 +21,7 @@ the exact bytes of the learner's parameters and optimizer state.
     python benchmarks/throughput.py                      # paper settings, Hopper-v5, K=5, fp32 + bf16
     python benchmarks/throughput.py --num-gpus-per-learner 1   # learner on a GPU (benchmarks/gpu_check.sh)
     python benchmarks/throughput.py --sweep              # K and env-runner scaling
+    python benchmarks/throughput.py --mechanisms default # DEPOConfig()'s mechanisms
     python benchmarks/throughput.py --iterations 2 --train-batch-size 2000
 """
 
@@ -42,13 +43,29 @@ def depo_name(precision: str) -> str:
     return "DEPO" if precision == "fp32" else f"DEPO-{precision}"
 
 
+def default_mechanisms() -> dict:
+    """DEPOConfig()'s own settings (those PPO lacks) where they differ from the paper's:
+    ``--mechanisms default`` times what a user of the defaults runs, at the paper's sizes."""
+    from rllib_depo.baselines import PPO_SETTINGS
+    from rllib_depo.depo import DEFAULT_TRAINING, PAPER_TRAINING
+
+    return {
+        k: v
+        for k, v in DEFAULT_TRAINING.items()
+        if k not in PPO_SETTINGS and k != "num_policies" and PAPER_TRAINING.get(k) != v
+    }
+
+
 def make_configs(args):
     """PPO (fp32, RLlib's) and DEPO in each of ``args.precisions``, same settings."""
     configs = {}
+    mechanisms = default_mechanisms() if args.mechanisms == "default" else {}
     for precision in args.precisions:
         depo = (
-            # The paper's DEPO (its mechanisms, filter off), sizes from the arguments.
+            # The paper's DEPO (its mechanisms, or with --mechanisms default DEPOConfig()'s;
+            # filter off either way), sizes from the arguments.
             DEPOConfig.paper()
+            .training(**mechanisms)
             .environment(args.env)
             .env_runners(
                 num_env_runners=args.num_env_runners, num_envs_per_env_runner=args.num_envs
@@ -257,6 +274,7 @@ def measure_memory(a):
             "num_cpus",
             "seed",
             "num_gpus_per_learner",
+            "mechanisms",
         ):
             cmd += ["--" + opt.replace("_", "-"), str(getattr(a, opt))]
         cmd += ["--precisions", *a.precisions]
@@ -277,7 +295,8 @@ def run_one(args, num_policies, num_env_runners):
         medians[name].update(mem)
     print_comparison(
         f"{args.env}, batch {args.train_batch_size}, minibatch {args.minibatch_size}, {args.num_epochs} epochs, "
-        f"K={num_policies}, {num_env_runners} env runner(s) x {a.num_envs} envs; medians over iterations "
+        f"K={num_policies}, {num_env_runners} env runner(s) x {a.num_envs} envs, {args.mechanisms} "
+        "mechanisms; medians over iterations "
         f"2..{args.iterations}",
         medians,
     )
@@ -315,6 +334,13 @@ def main(argv=None):
     )
     p.add_argument(
         "--num-gpus-per-learner", type=float, default=0, help="GPUs per learner (default 0: CPU)"
+    )
+    p.add_argument(
+        "--mechanisms",
+        choices=["paper", "default"],
+        default="paper",
+        help="DEPO's mechanisms: the paper's (default; diversity on, own-row critics) or "
+        "DEPOConfig()'s (no diversity, critics on the shared batch), at the sizes given",
     )
     p.add_argument("--memory-probe", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
