@@ -809,7 +809,10 @@ def _stats(values):
 
 
 def _fmt(s):
-    return "n/a" if s is None else f"{s[0]:.0f} +- {s[1]:.0f}"
+    """``mean +- std`` over seeds; the value alone for one seed."""
+    if s is None:
+        return "n/a"
+    return f"{s[0]:.0f}" if s[2] == 1 else f"{s[0]:.0f} +- {s[1]:.0f}"
 
 
 COLUMNS = (
@@ -910,7 +913,7 @@ def report(args) -> str:
     parts = [
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}. "
         "Final scores: each trial's last checkpoint, deterministic, one env copy, "
-        "10 episodes per policy; mean +- std over seeds.",
+        "10 episodes per policy; mean +- std over seeds (the value alone for one seed).",
     ]
     for phase, spec in PHASES.items():
         if any(r["phase"] == phase for r in rows):
