@@ -750,10 +750,23 @@ def _archive(phase: str, name: str) -> str:
     return os.path.join(SNAPSHOT, phase, "unfinished", name + ".tar.gz")
 
 
+def _up_to_date(archive: str, folder: str) -> bool:
+    """True if ``archive`` exists and is newer than every file below ``folder`` (files
+    unpacked from it keep their packed times, older than the archive)."""
+    if not os.path.exists(archive):
+        return False
+    newest = max(
+        (os.path.getmtime(os.path.join(d, f)) for d, _, files in os.walk(folder) for f in files),
+        default=0.0,
+    )
+    return os.path.getmtime(archive) >= newest
+
+
 def archive_unfinished(args) -> int:
     """Packs every started, unfinished experiment of the storage (its trials' results
     and checkpoints, the 2 newest each, and Tune's state: the newest checkpoint Tune's
-    state knows is among them) into ``benchmarks/study/{phase}/unfinished``."""
+    state knows is among them) into ``benchmarks/study/{phase}/unfinished``; one that has
+    not run since its archive was written keeps that archive (no change to commit)."""
     import tarfile
 
     count = 0
@@ -765,6 +778,8 @@ def archive_unfinished(args) -> int:
                 continue
             if not glob.glob(os.path.join(exp_dir, "*", "checkpoint_*")):
                 continue
+            if _up_to_date(_archive(phase, name), exp_dir):
+                continue  # nothing ran since it was packed (or unpacked): keep the file as is
             os.makedirs(os.path.dirname(_archive(phase, name)), exist_ok=True)
             with tarfile.open(_archive(phase, name), "w:gz") as tar:
                 tar.add(exp_dir, arcname=name)
