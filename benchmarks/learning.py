@@ -381,8 +381,9 @@ def final_scores(trial_dir: str, episodes: int, checkpoint=None) -> dict:
     from rllib_depo.names import AGGREGATIONS, EVAL_AGGREGATIONS
     from rllib_depo.tools.evaluation import CheckpointPolicy
 
-    ckpts = sorted(glob.glob(os.path.join(trial_dir, "checkpoint_*")))
-    ckpt = os.path.join(trial_dir, checkpoint) if checkpoint else ckpts[-1]
+    ckpt = os.path.join(
+        trial_dir, checkpoint or sorted(glob.glob(os.path.join(trial_dir, "checkpoint_*")))[-1]
+    )
     policy = CheckpointPolicy(ckpt, seed=10_000)  # evaluation episodes unseen in training
     try:
         if policy.is_depo:
