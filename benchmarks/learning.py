@@ -142,7 +142,7 @@ SHARED_CRITIC = {"critic_on_shared_batch": True}
 def _default_mechanisms():
     """DEPOConfig()'s own settings (those PPO does not have), and a check that the
     study's shared settings are DEPOConfig()'s: the confirmation's "depo" is the default."""
-    from rllib_depo.baselines import PPO_SETTINGS
+    from rllib_depo.baselines import depo_own_settings
     from rllib_depo.depo import DEFAULT_MODEL, DEFAULT_OBSERVATION_FILTER, DEFAULT_TRAINING
 
     mismatched = {
@@ -151,10 +151,7 @@ def _default_mechanisms():
     assert not mismatched and MODEL == DEFAULT_MODEL, (
         f"the study's BASE is not DEPOConfig()'s: {mismatched}"
     )
-    own = {
-        k: v for k, v in DEFAULT_TRAINING.items() if k not in PPO_SETTINGS and k != "num_policies"
-    }
-    return {**own, "observation_filter": DEFAULT_OBSERVATION_FILTER}
+    return {**depo_own_settings(DEFAULT_TRAINING), "observation_filter": DEFAULT_OBSERVATION_FILTER}
 
 
 DEFAULT_MECHANISMS = _default_mechanisms()

@@ -46,14 +46,11 @@ def depo_name(precision: str) -> str:
 def default_mechanisms() -> dict:
     """DEPOConfig()'s own settings (those PPO lacks) where they differ from the paper's:
     ``--mechanisms default`` times what a user of the defaults runs, at the paper's sizes."""
-    from rllib_depo.baselines import PPO_SETTINGS
+    from rllib_depo.baselines import depo_own_settings
     from rllib_depo.depo import DEFAULT_TRAINING, PAPER_TRAINING
 
-    return {
-        k: v
-        for k, v in DEFAULT_TRAINING.items()
-        if k not in PPO_SETTINGS and k != "num_policies" and PAPER_TRAINING.get(k) != v
-    }
+    own = depo_own_settings(DEFAULT_TRAINING)
+    return {k: v for k, v in own.items() if PAPER_TRAINING.get(k) != v}
 
 
 def make_configs(args):

@@ -29,6 +29,13 @@ PPO_SETTINGS = (
 )
 
 
+def depo_own_settings(training: dict) -> dict:
+    """The settings of ``training`` (e.g. ``DEFAULT_TRAINING``) that are DEPO's own
+    mechanisms: neither a PPO setting (``PPO_SETTINGS``, which PPO and IPPO share) nor
+    the ensemble size ``num_policies``. What a DEPO variant adds on top of PPO."""
+    return {k: v for k, v in training.items() if k not in PPO_SETTINGS and k != "num_policies"}
+
+
 def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
     """RLlib's PPO with the env, env runners, learners, seed, networks and PPO
     hyper-parameters of ``depo_config``.

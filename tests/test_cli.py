@@ -111,6 +111,21 @@ def test_mujoco_tuned_example_has_the_papers_settings_and_builds(ray_session, pa
         algo.stop()
 
 
+def test_depo_own_settings_are_the_defaults_ppo_has_no_setting_for():
+    """Reference: RLlib's PPOConfig itself. DEPO's own settings are the keys of
+    DEFAULT_TRAINING that PPOConfig has no attribute for, less the ensemble size."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    from rllib_depo.baselines import depo_own_settings
+    from rllib_depo.depo import DEFAULT_TRAINING
+
+    ppo = PPOConfig()
+    expected = {k: v for k, v in DEFAULT_TRAINING.items() if not hasattr(ppo, k)}
+    expected.pop("num_policies")
+    assert depo_own_settings(DEFAULT_TRAINING) == expected
+    assert "use_diversity" in expected and "lr" not in expected
+
+
 @pytest.mark.parametrize("path", DEFAULT_FILES, ids=os.path.basename)
 def test_default_tuned_example_holds_depos_defaults_for_all_three_algorithms(path):
     """The files hold DEPOConfig()'s defaults (DEPO) and the same shared settings, network
