@@ -874,6 +874,20 @@ def _mean_se(xs):
     return m, se
 
 
+def held_out_best(ep: dict, members) -> list:
+    """The best member's returns with no selection bias, by 2-fold cross-fitting: the
+    member with the highest mean on the even-numbered episodes is scored on the odd ones,
+    and the one best on the odd episodes is scored on the even ones. Each episode's value
+    thus comes from a member chosen without seeing that episode, unlike ``best_member``
+    (the max of K means on the very episodes it reports, biased upwards when members are
+    close). Paired with the other policies episode by episode, like them."""
+    n = len(ep[members[0]])
+    halves = (range(0, n, 2), range(1, n, 2))
+    pick = [max(members, key=lambda k: sum(ep[k][i] for i in half)) for half in halves]
+    # episode i (in half i % 2) takes the member chosen on the other half
+    return [ep[pick[1 - i % 2]][i] for i in range(n)]
+
+
 def paired_table(rows, phase: str) -> str:
     """Per trial, from the per-episode returns (EPISODES): every policy of a checkpoint,
     and PPO's of the same seed, met the same start states (see final_scores), so the
@@ -893,8 +907,9 @@ def paired_table(rows, phase: str) -> str:
     out = [
         "| env | variant | seed | ensemble (PPO: policy) | best member | "
         "ensemble - best member | ensemble - mean member | episodes ensemble >= best member "
+        "| best member, held out | ensemble - best member, held out "
         "| ensemble - PPO, same seed |",
-        "|" + " --- |" * 9,
+        "|" + " --- |" * 11,
     ]
     for r in sorted(sel, key=lambda r: (r["env"], r["seed"], r["preset"])):
         ep = r[EPISODES]
@@ -902,7 +917,7 @@ def paired_table(rows, phase: str) -> str:
         if r["algo"] == "PPO":
             out.append(
                 f"| {r['env']} | {r['preset']} | {r['seed']} | {fmt(ep['policy'])} "
-                "| n/a | n/a | n/a | n/a | n/a |"
+                "| n/a | n/a | n/a | n/a | n/a | n/a | n/a |"
             )
             continue
         members = sorted((k for k in ep if k.startswith("member_")), key=lambda k: int(k[7:]))
@@ -910,10 +925,11 @@ def paired_table(rows, phase: str) -> str:
         ens = ep["ensemble"]
         mean_member = [sum(ep[k][i] for k in members) / len(members) for i in range(len(ens))]
         wins = sum(e >= b for e, b in zip(ens, ep[best]))
+        held = held_out_best(ep, members)
         out.append(
             f"| {r['env']} | {r['preset']} | {r['seed']} | {fmt(ens)} | {best}: {fmt(ep[best])} "
             f"| {diff(ens, ep[best])} | {diff(ens, mean_member)} | {wins} of {len(ens)} "
-            f"| {diff(ens, base) if base else 'n/a'} |"
+            f"| {fmt(held)} | {diff(ens, held)} | {diff(ens, base) if base else 'n/a'} |"
         )
     return "\n".join(out)
 
@@ -943,7 +959,9 @@ def report(args) -> str:
                     "Per trial, episode by episode (every policy of a trial, and PPO of the "
                     "same seed, met the same 10 start states; +- one standard error over "
                     "episodes; the best member is the one with the highest mean on these "
-                    "same episodes, so it is the max of K noisy scores):",
+                    "same episodes, so it is the max of K noisy scores; the held-out best "
+                    "member is chosen on the even episodes and scored on the odd ones, and "
+                    "the other way round, so no episode scores the member it chose):",
                     "",
                     paired,
                 ]
