@@ -42,11 +42,14 @@ edits cannot reach running workers.
     python benchmarks/learning.py --phase screening --status        # what is done
     python benchmarks/learning.py --phase screening --variants depo-obs-nodiv-sc-ppoclip
     python benchmarks/learning.py --report                          # docs/learning.*
+    python benchmarks/learning.py --phase confirmation --rescore 30 --workers 2
 
 Final scores: each trial's last checkpoint (at the budget), evaluated with
 ``rllib-depo evaluate``'s code in the worker: one env copy, deterministic,
 ``--final-episodes`` (10) episodes per policy (every member and aggregation for
 DEPO / IPPO, the policy for PPO), seed 10000 (episodes unseen in training).
+``--rescore N`` scores the same checkpoints again with N episodes (ensemble and
+members), for tighter ensemble-vs-member comparisons; its tables follow the others.
 """
 
 import argparse
@@ -367,15 +370,16 @@ def _last_result(trial_dir: str) -> dict:
     return last
 
 
-def final_scores(trial_dir: str, episodes: int, checkpoint=None) -> dict:
+def final_scores(trial_dir: str, episodes: int, checkpoint=None, every_aggregation=True) -> dict:
     """The scores of checkpoint ``checkpoint`` (default: the trial's last): every member
-    and aggregation (DEPO, IPPO) or the policy (PPO), ``episodes`` deterministic
-    episodes each on one env copy, and each policy's per-episode returns.
+    and aggregation (DEPO, IPPO; with ``every_aggregation=False`` only the Eq. 6
+    ensemble) or the policy (PPO), ``episodes`` deterministic episodes each on one env
+    copy, and each policy's per-episode returns.
 
     Every policy meets the same start states: the runner reseeds its env (seed 10000)
     at each ``sample(num_episodes=...)``, so the i-th episode of every policy starts
     alike and policies can be compared episode by episode (paired)."""
-    from rllib_depo.names import AGGREGATIONS, EVAL_AGGREGATIONS
+    from rllib_depo.names import AGGREGATIONS, AVERAGE, ENSEMBLE_EVAL, EVAL_AGGREGATIONS
     from rllib_depo.tools.evaluation import CheckpointPolicy
 
     ckpt = os.path.join(
@@ -385,9 +389,12 @@ def final_scores(trial_dir: str, episodes: int, checkpoint=None) -> dict:
     try:
         if policy.is_depo:
             runs = {r.policy: r for r in policy.select_members(episodes)}
-            for agg, name in zip(AGGREGATIONS, EVAL_AGGREGATIONS):
-                runs[name] = policy.run(episodes, aggregation=agg)
-            runs[EXECUTED] = executed_ensemble(policy, episodes)
+            if every_aggregation:
+                for agg, name in zip(AGGREGATIONS, EVAL_AGGREGATIONS):
+                    runs[name] = policy.run(episodes, aggregation=agg)
+                runs[EXECUTED] = executed_ensemble(policy, episodes)
+            else:
+                runs[ENSEMBLE_EVAL] = policy.run(episodes, aggregation=AVERAGE)
         else:
             runs = {"policy": policy.run(episodes)}
     finally:
@@ -523,6 +530,126 @@ def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> N
         json.dump({"episodes": episodes, "rows": rows}, f, indent=1)
 
 
+# ---- rescoring -------------------------------------------------------------------
+# `--rescore N`: each finished experiment's scored checkpoints again with N episodes
+# per policy, the Eq. 6 ensemble and every member (PPO: its policy), since 10 episodes
+# leave "ensemble - best member" one standard error wide of about the gap itself. Same
+# env seed as the final scores, so the first 10 of the N episodes must repeat the
+# recorded ones (checked: a mismatch stops). Written per experiment, at once, to
+# benchmarks/study/{phase}/rescored_{N}/{name}.json (to commit); the command resumes.
+
+
+def _rescored_path(phase: str, name: str, episodes: int) -> str:
+    return os.path.join(SNAPSHOT, phase, f"rescored_{episodes}", name + ".json")
+
+
+def _final_rows(args, name: str):
+    """The rows of finished experiment ``name``: the storage's final.json, else the snapshot."""
+    for path in (
+        os.path.join(args.storage, args.phase, name, "final.json"),
+        os.path.join(SNAPSHOT, args.phase, name + ".json"),
+    ):
+        if os.path.exists(path):
+            with open(path) as f:
+                return json.load(f)["rows"]
+    raise SystemExit(f"{name} has no final scores in {args.storage} or {SNAPSHOT}.")
+
+
+def _scored_trials(args, name: str, rows):
+    """The trial folders that hold each row's checkpoint: the storage's, else the kept
+    archive's (``benchmarks/study/{phase}/final/``), unpacked below ``{storage}/{phase}/kept``."""
+    import tarfile
+
+    trials = trial_dirs(os.path.join(args.storage, args.phase, name))
+    if not trials:
+        archive = _final_archive(args.phase, name)
+        if not os.path.exists(archive):
+            raise SystemExit(
+                f"{name}: no trial in {args.storage} and no kept checkpoint {archive}: "
+                "nothing to rescore it from."
+            )
+        kept = os.path.join(args.storage, args.phase, "kept")
+        if not os.path.isdir(os.path.join(kept, name)):
+            with tarfile.open(archive) as tar:
+                tar.extractall(kept, filter="data")
+        trials = sorted(
+            os.path.dirname(p) for p in glob.glob(os.path.join(kept, name, "*", "params.json"))
+        )
+    if len(trials) != len(rows):
+        raise SystemExit(f"{name}: {len(rows)} rows but {len(trials)} trial folders {trials}.")
+    return trials
+
+
+def check_repeats(name: str, seed, recorded: dict, rescored: dict) -> None:
+    """The first episodes of each rescored policy must be the recorded ones (same
+    checkpoint, same env seed, deterministic actions); stops on a mismatch rather than
+    report two different evaluations as one."""
+    for k, old in (recorded or {}).items():
+        if k not in rescored:
+            continue
+        new = rescored[k][: len(old)]
+        if any(abs(a - b) > 2e-3 + 1e-6 * abs(a) for a, b in zip(old, new)):  # 3 decimals kept
+            raise SystemExit(
+                f"{name} seed {seed}: {k}'s rescored episodes {new} do not repeat the recorded "
+                f"{old}; final scoring is not reproducible here, not mixing them."
+            )
+
+
+def rescore(args) -> int:
+    """Rescores (see above) the finished experiments of ``--phase`` (``--variants``)
+    that have no ``rescored_{N}`` file yet and that no live process holds."""
+    n, count = args.rescore, 0
+    phase_dir = os.path.join(args.storage, args.phase)
+    for _, variant, _, name in jobs(args.phase):
+        out = _rescored_path(args.phase, name, n)
+        if args.variants and variant not in args.variants:
+            continue
+        if os.path.exists(out) or not done(args, name) or not claim(phase_dir, name + ".rescore"):
+            continue
+        try:
+            start, rows = time.time(), _final_rows(args, name)
+            rescored = []
+            for r, t in zip(rows, _scored_trials(args, name, rows)):
+                scored = final_scores(t, n, checkpoint=r["checkpoint"], every_aggregation=False)
+                check_repeats(name, r["seed"], r.get(EPISODES), scored[EPISODES])
+                keep = ("phase", "env", "algo", "preset", "seed", "env_steps", "checkpoint")
+                rescored.append(
+                    {k: r[k] for k in keep} | {EPISODES: scored[EPISODES], LENGTHS: scored[LENGTHS]}
+                )
+            os.makedirs(os.path.dirname(out), exist_ok=True)
+            with open(out + ".part", "w") as f:
+                json.dump({"episodes": n, "rows": rescored}, f, separators=(",", ":"))
+            os.replace(out + ".part", out)
+            count += 1
+            print(f"{name}: rescored with {n} episodes in {time.time() - start:.0f} s", flush=True)
+        finally:
+            release(phase_dir, name + ".rescore")
+    return count
+
+
+def load_rescored(phase: str):
+    """``{N: rows}`` of every ``--rescore N`` of ``phase`` (committed files)."""
+    out = {}
+    for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "rescored_*", "*.json"))):
+        with open(path) as f:
+            data = json.load(f)
+        out.setdefault(data["episodes"], []).extend(data["rows"])
+    return out
+
+
+def scores_from_episodes(r: dict) -> dict:
+    """A rescored row with the table's columns, means of its per-episode returns
+    (n/a for the policies rescoring does not run)."""
+    mean = {k: sum(v) / len(v) for k, v in r[EPISODES].items()}
+    members = [v for k, v in mean.items() if k.startswith("member_")]
+    return r | {
+        "ensemble": mean.get("ensemble"),
+        "policy": mean.get("policy"),
+        "mean_member": sum(members) / len(members) if members else None,
+        "best_member": max(members) if members else None,
+    }
+
+
 # ---- workers ---------------------------------------------------------------------
 
 
@@ -621,6 +748,8 @@ def run_workers(args) -> int:
             "--final-episodes",
             str(args.final_episodes),
         ]
+        if args.rescore:
+            cmd += ["--rescore", str(args.rescore)]
         if args.variants:
             cmd += ["--variants", *args.variants]
         procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT))
@@ -965,6 +1094,19 @@ def report(args) -> str:
                     "",
                     paired,
                 ]
+            for n, rescored in sorted(load_rescored(phase).items()):
+                parts += [
+                    "",
+                    f"### {phase}, rescored: {n} episodes per policy (`--rescore {n}`)",
+                    "",
+                    f"The same checkpoints and start states, {n} episodes of the Eq. 6 ensemble "
+                    "and of every member (PPO: its policy); the first 10 are the ones above. "
+                    f"{len(rescored)} trials so far.",
+                    "",
+                    table([scores_from_episodes(r) for r in rescored], phase),
+                    "",
+                    paired_table(rescored, phase),
+                ]
     text = "\n".join(parts) + "\n"
     os.makedirs(args.storage, exist_ok=True)
     with open(os.path.join(args.storage, "tables.md"), "w") as f:
@@ -1034,6 +1176,14 @@ def main(argv=None):
         "fill them in (stops if a rescored mean differs from the recorded one)",
     )
     p.add_argument(
+        "--rescore",
+        type=int,
+        metavar="N",
+        help="score the finished experiments' checkpoints again, N episodes per policy "
+        f"(the ensemble and every member; PPO's policy), into {SNAPSHOT}/PHASE/rescored_N "
+        "(with --workers: that many at once); trains nothing",
+    )
+    p.add_argument(
         "--snapshot",
         action="store_true",
         help=f"copy finished experiments' scores and curves into {SNAPSHOT}, and archive "
@@ -1061,6 +1211,10 @@ def main(argv=None):
         help="run only these of the phase's variants (in the phase's order); default all",
     )
     args = p.parse_args(argv)
+    if args.rescore is not None and args.rescore < 2:
+        p.error(
+            f"--rescore {args.rescore}: need at least 2 episodes per policy (a standard error)."
+        )
     unknown = sorted(set(args.variants or ()) - set(PHASES[args.phase]["variants"]))
     if unknown:
         p.error(
@@ -1081,6 +1235,12 @@ def main(argv=None):
         print(report(args))
         if args.plot:
             plot(args)
+        return 0
+    if args.worker and args.rescore:
+        import torch
+
+        torch.set_num_threads(1)  # as the final scores ran (see worker)
+        print(f"{rescore(args)} experiments rescored", flush=True)
         return 0
     if args.worker:
         return worker(args)
