@@ -181,6 +181,17 @@ def _variants():
     )
     # Confirmation: DEPO's defaults (DEPOConfig(), chosen from the screening) and the paper.
     v["depo"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS})
+    # Round 3 (after the confirmation's seeds 0-1: the default's members stay ~0.003
+    # apart, so Eq. 6 is one more member; IPPO's are ~3000x further and the average
+    # loses): the default with room between its members. With kl_reference="behaviour"
+    # the adapted KL penalty holds the mean KL(pi_i || pi_k) over the rows it trains on near
+    # kl_target, so kl_target sets how far members may drift; "own" removes the pull.
+    for target in (0.03, 0.1):
+        v[f"depo-default-kltarget{round(target * 100):02d}"] = (
+            "DEPO",
+            {**PAPER, **DEFAULT_MECHANISMS, "kl_target": target},
+        )
+    v["depo-default-klown"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS, "kl_reference": "own"})
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -213,6 +224,10 @@ PHASES = {
             "depo-obs-nodiv",
             "depo-obs-nodiv-sc-ppoclip",
             "depo-obs-bounded",
+            # round 3: the default with room between its members (see _variants)
+            "depo-default-kltarget03",
+            "depo-default-kltarget10",
+            "depo-default-klown",
             # each remedy alone, PPO's own settings
             "depo-klown",
             "depo-bounded",
