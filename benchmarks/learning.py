@@ -180,20 +180,22 @@ def _variants():
         {**OBS, "use_diversity": False, **SHARED_CRITIC, "use_two_side_clip": False},
     )
     # Confirmation: DEPO's defaults (DEPOConfig(), chosen from the screening) and the paper.
-    v["depo"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS})
+    default = {**PAPER, **DEFAULT_MECHANISMS}
+    v["depo"] = ("DEPO", dict(default))
     # Round 3 (after the confirmation's seeds 0-1: the default's members stay ~0.003
     # apart, so Eq. 6 is one more member; IPPO's are ~3000x further and the average
     # loses): the default with room between its members. With kl_reference="behaviour"
-    # the adapted KL penalty holds the mean KL(pi_i || pi_k) over the rows it trains on near
-    # kl_target, so kl_target sets how far members may drift; "own" removes the pull.
+    # the adapted KL penalty holds each member's mean KL(pi_i || pi_k) over the rows it
+    # trains on near kl_target, so kl_target sets how far members may drift; "own"
+    # removes the pull.
     for target in (0.03, 0.1):
         v[f"depo-default-kltarget{round(target * 100):02d}"] = (
             "DEPO",
-            {**PAPER, **DEFAULT_MECHANISMS, "kl_target": target},
+            {**default, "kl_target": target},
         )
-    v["depo-default-klown"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS, "kl_reference": "own"})
+    v["depo-default-klown"] = ("DEPO", {**default, "kl_reference": "own"})
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
-    v["depo-bf16"] = ("DEPO", {**PAPER, **DEFAULT_MECHANISMS, "learner_precision": "bf16"})
+    v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
     v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
