@@ -50,6 +50,9 @@ Final scores: each trial's last checkpoint (at the budget), evaluated with
 DEPO / IPPO, the policy for PPO), seed 10000 (episodes unseen in training).
 ``--rescore N`` scores the same checkpoints again with N episodes (ensemble and
 members), for tighter ensemble-vs-member comparisons; its tables follow the others.
+Its first 10 episodes repeat the recorded ones only on the CPU model that scored them
+(rows keep ``cpu``; rounding differs between models and MuJoCo episodes diverge):
+elsewhere it stops, or with ``--rescore-anywhere`` keeps a fresh draw, marked so.
 """
 
 import argparse
@@ -91,6 +94,21 @@ def _code_version() -> str:
 
 
 CODE_VERSION = _code_version()
+
+
+def _cpu_model() -> str:
+    """The CPU the scores are computed on: floating-point results, and so MuJoCo's
+    chaotic episodes, differ between CPU models, so a rescore repeats the recorded
+    episodes only on the model that scored them."""
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return " ".join(line.split(":", 1)[1].split())
+    return platform.processor() or platform.machine() or "unknown"
+
+
+CPU_MODEL = _cpu_model()
 
 # ---- what is run ----------------------------------------------------------------
 
@@ -536,6 +554,7 @@ def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> N
         r["checkpoint"] = scored["checkpoint"]
         r[EPISODES], r[LENGTHS] = scored[EPISODES], scored[LENGTHS]
         r["code"] = CODE_VERSION
+        r["cpu"] = CPU_MODEL
         r["train_time_s"] = round(float(last.get("time_total_s", 0.0)), 1)
         r["eval_time_s"] = round(time.time() - start, 1)
         rows.append(r)
@@ -597,19 +616,35 @@ def _scored_trials(args, name: str, rows):
     return trials
 
 
-def check_repeats(name: str, seed, recorded: dict, rescored: dict) -> None:
-    """The first episodes of each rescored policy must be the recorded ones (same
-    checkpoint, same env seed, deterministic actions); stops on a mismatch rather than
-    report two different evaluations as one."""
-    for k, old in (recorded or {}).items():
+def check_repeats(name: str, row: dict, rescored: dict, anywhere: bool = False) -> bool:
+    """Whether the first episodes of each rescored policy are the recorded ones (same
+    checkpoint, same env seed, deterministic actions). On the CPU model that scored
+    ``row`` they must be: a mismatch stops rather than report two different
+    evaluations as one. Scored on another (or an unrecorded) model, episodes diverge
+    from rounding alone; ``anywhere`` then keeps the rescore as a fresh draw from the
+    same start states (False returned, and recorded in the rescored file)."""
+    scored_on = row.get("cpu")
+    for k, old in (row.get(EPISODES) or {}).items():
         if k not in rescored:
             continue
         new = rescored[k][: len(old)]
         if any(abs(a - b) > 2e-3 + 1e-6 * abs(a) for a, b in zip(old, new)):  # 3 decimals kept
-            raise SystemExit(
-                f"{name} seed {seed}: {k}'s rescored episodes {new} do not repeat the recorded "
-                f"{old}; final scoring is not reproducible here, not mixing them."
+            if anywhere and scored_on != CPU_MODEL:
+                return False
+            where = (
+                f"on this CPU ({CPU_MODEL}), which scored them: final scoring is not "
+                "reproducible here"
+                if scored_on == CPU_MODEL
+                else f"scored on {scored_on or 'an unrecorded CPU'}, rescored on {CPU_MODEL}: "
+                "rounding differs between CPU models and chaotic episodes diverge; rescore "
+                "on the scoring machine, or pass --rescore-anywhere to keep all N episodes "
+                "as a fresh draw from the same start states"
             )
+            raise SystemExit(
+                f"{name} seed {row['seed']}: {k}'s rescored episodes {new} do not repeat the "
+                f"recorded {old} ({where}); not mixing them."
+            )
+    return True
 
 
 def rescore(args) -> int:
@@ -628,10 +663,12 @@ def rescore(args) -> int:
             rescored = []
             for r, t in zip(rows, _scored_trials(args, name, rows)):
                 scored = final_scores(t, n, checkpoint=r["checkpoint"], every_aggregation=False)
-                check_repeats(name, r["seed"], r.get(EPISODES), scored[EPISODES])
+                repeats = check_repeats(name, r, scored[EPISODES], args.rescore_anywhere)
                 keep = ("phase", "env", "algo", "preset", "seed", "env_steps", "checkpoint")
                 rescored.append(
-                    {k: r[k] for k in keep} | {EPISODES: scored[EPISODES], LENGTHS: scored[LENGTHS]}
+                    {k: r[k] for k in keep}
+                    | {EPISODES: scored[EPISODES], LENGTHS: scored[LENGTHS]}
+                    | {"cpu": CPU_MODEL, "repeats_recorded": repeats}
                 )
             os.makedirs(os.path.dirname(out), exist_ok=True)
             with open(out + ".part", "w") as f:
@@ -767,6 +804,8 @@ def run_workers(args) -> int:
         ]
         if args.rescore:
             cmd += ["--rescore", str(args.rescore)]
+        if args.rescore_anywhere:
+            cmd.append("--rescore-anywhere")
         if args.variants:
             cmd += ["--variants", *args.variants]
         procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT))
@@ -1117,7 +1156,10 @@ def report(args) -> str:
                     f"### {phase}, rescored: {n} episodes per policy (`--rescore {n}`)",
                     "",
                     f"The same checkpoints and start states, {n} episodes of the Eq. 6 ensemble "
-                    "and of every member (PPO: its policy); the first 10 are the ones above. "
+                    "and of every member (PPO: its policy); the first 10 are the ones above, "
+                    "except on the trials rescored on another CPU model than their final "
+                    "scores (`--rescore-anywhere`: a fresh draw of all N): "
+                    f"{sum(not r.get('repeats_recorded', True) for r in rescored)} of "
                     f"{len(rescored)} trials so far.",
                     "",
                     table([scores_from_episodes(r) for r in rescored], phase),
@@ -1201,6 +1243,13 @@ def main(argv=None):
         "(with --workers: that many at once); trains nothing",
     )
     p.add_argument(
+        "--rescore-anywhere",
+        action="store_true",
+        help="with --rescore: where a trial was scored on another (or an unrecorded) CPU "
+        "model, keep its N episodes as a fresh draw instead of stopping because the first "
+        "ones do not repeat the recorded ones (still stops on the scoring CPU model)",
+    )
+    p.add_argument(
         "--snapshot",
         action="store_true",
         help=f"copy finished experiments' scores and curves into {SNAPSHOT}, and archive "
@@ -1232,6 +1281,8 @@ def main(argv=None):
         p.error(
             f"--rescore {args.rescore}: need at least 2 episodes per policy (a standard error)."
         )
+    if args.rescore_anywhere and args.rescore is None:
+        p.error("--rescore-anywhere only applies with --rescore N.")
     unknown = sorted(set(args.variants or ()) - set(PHASES[args.phase]["variants"]))
     if unknown:
         p.error(
