@@ -1125,7 +1125,10 @@ def report(args) -> str:
     with open(os.path.join(DOCS, "learning.json"), "w") as f:
         json.dump(rows, f, indent=1)
     parts = [
-        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}. "
+        f"Report written on {platform.machine()}, {os.cpu_count()} CPUs, Python "
+        f"{platform.python_version()}; final scores computed on "
+        f"{', '.join(sorted({r['cpu'] for r in rows if r.get('cpu')})) or 'unrecorded CPUs'}"
+        f" ({sum(not r.get('cpu') for r in rows)} rows from before `cpu` was recorded). "
         "Final scores: each trial's last checkpoint, deterministic, one env copy, "
         "10 episodes per policy; mean +- std over seeds (the value alone for one seed).",
     ]
