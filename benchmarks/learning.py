@@ -1162,8 +1162,8 @@ def report(args) -> str:
                     "and of every member (PPO: its policy); the first 10 are the ones above, "
                     "except on the trials rescored on another CPU model than their final "
                     "scores (`--rescore-anywhere`: a fresh draw of all N): "
-                    f"{sum(not r.get('repeats_recorded', True) for r in rescored)} of "
-                    f"{len(rescored)} trials so far.",
+                    f"{sum(not r.get('repeats_recorded', True) for r in rescored)} of the "
+                    f"{len(rescored)} trials rescored.",
                     "",
                     table([scores_from_episodes(r) for r in rescored], phase),
                     "",
