@@ -288,7 +288,9 @@ PHASES = {
         # seed by seed, so each session's results are whole comparisons (DEPO's
         # defaults against PPO on one env and seed first) rather than 3 seeds of one.
         "per_seed": True,
-        "variants": ("depo", "ppo", "ippo", "depo-paper"),
+        # depo-default-kltarget10 (added 2026-12-17): round 3's best screening variant
+        # (kl_target 0.1 on the defaults); it runs after the four the confirmation began with.
+        "variants": ("depo", "ppo", "ippo", "depo-paper", "depo-default-kltarget10"),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
     },
