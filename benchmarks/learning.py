@@ -216,6 +216,9 @@ def _variants():
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
     v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
+    # Round 3's control: kl_target also sets the size of each member's step, so PPO
+    # gets the same looser trust region as depo-default-kltarget10.
+    v["ppo-kltarget10"] = ("PPO", {**PPO_BASE, "kl_target": 0.1})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
     v["ippo"] = ("IPPO", dict(PPO_BASE))
     return v
@@ -248,6 +251,7 @@ PHASES = {
             "depo-default-kltarget03",
             "depo-default-kltarget10",
             "depo-default-klown",
+            "ppo-kltarget10",
             # each remedy alone, PPO's own settings
             "depo-klown",
             "depo-bounded",
