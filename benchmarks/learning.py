@@ -56,6 +56,7 @@ elsewhere it stops, or with ``--rescore-anywhere`` keeps a fresh draw, marked so
 """
 
 import argparse
+import collections
 import contextlib
 import errno
 import fcntl
@@ -216,7 +217,7 @@ def _variants():
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
     v["ppo-nokl"] = ("PPO", {**PPO_BASE, "use_kl_loss": False})
-    # Round 3's control: kl_target also sets the size of each member's step, so PPO
+    # Round 3's control: kl_target also sets the size of each policy's step, so PPO
     # gets the same looser trust region as depo-default-kltarget10.
     v["ppo-kltarget10"] = ("PPO", {**PPO_BASE, "kl_target": 0.1})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
@@ -1130,11 +1131,14 @@ def report(args) -> str:
     os.makedirs(DOCS, exist_ok=True)
     with open(os.path.join(DOCS, "learning.json"), "w") as f:
         json.dump(rows, f, indent=1)
+    cpus = collections.Counter(r.get("cpu") for r in rows)
+    scored_on = ", ".join(
+        f"{cpu} ({n} rows)" if cpu else f"unrecorded CPUs ({n} rows from before `cpu` was recorded)"
+        for cpu, n in sorted(cpus.items(), key=lambda item: item[0] or "")
+    )
     parts = [
         f"Report written on {platform.machine()}, {os.cpu_count()} CPUs, Python "
-        f"{platform.python_version()}; final scores computed on "
-        f"{', '.join(sorted({r['cpu'] for r in rows if r.get('cpu')})) or 'unrecorded CPUs'}"
-        f" ({sum(not r.get('cpu') for r in rows)} rows from before `cpu` was recorded). "
+        f"{platform.python_version()}; final scores computed on {scored_on}. "
         "Final scores: each trial's last checkpoint, deterministic, one env copy, "
         "10 episodes per policy; mean +- std over seeds (the value alone for one seed).",
     ]
