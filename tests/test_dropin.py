@@ -145,6 +145,36 @@ def test_dict_observations_train_through_rllibs_flatten_connector(ray_session):
         algo.stop()
 
 
+def test_an_lr_schedule_sets_every_members_step_and_zero_stops_the_members(ray_session):
+    """RLlib's piecewise-linear ``lr`` schedule (``[[t, lr], ...]`` over env steps)
+    reaches DEPO's optimizer although DEPO steps it itself: after each iteration the
+    optimizer's lr is the linear interpolation at the steps sampled so far, and an
+    update at lr 0 leaves every trainable weight exactly as it was."""
+    from ray.rllib.core import DEFAULT_MODULE_ID
+
+    algo = tiny().training(lr=[[0, 1e-3], [600, 0.0]]).build_algo()
+    try:
+        learner = algo.learner_group._learner
+        optimizer = learner.get_optimizer(DEFAULT_MODULE_ID)
+
+        def weights():
+            return [p.detach().clone() for g in optimizer.param_groups for p in g["params"]]
+
+        for _ in range(3):
+            before = weights()
+            result = algo.train()
+            steps = result["num_env_steps_sampled_lifetime"]
+            expected = 1e-3 * max(0.0, 1.0 - steps / 600)
+            assert optimizer.param_groups[0]["lr"] == pytest.approx(expected, abs=1e-12)
+            assert any(not torch.equal(a, b) for a, b in zip(before, weights()))
+        assert steps >= 600 and optimizer.param_groups[0]["lr"] == 0.0
+        before = weights()
+        algo.train()
+        assert all(torch.equal(a, b) for a, b in zip(before, weights()))
+    finally:
+        algo.stop()
+
+
 def test_multi_agent_env_is_refused_with_what_to_do():
     from ray.rllib.examples.envs.classes.multi_agent import MultiAgentPendulum
 
