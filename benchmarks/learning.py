@@ -131,6 +131,7 @@ BASE = {
 }
 MODEL = {"fcnet_hiddens": [64, 64], "fcnet_activation": "tanh"}
 NUM_POLICIES = 5
+CONFIRMATION_STEPS = 1_000_000  # the confirmation's budget (the issue: >= 1M env steps)
 
 # DEPO's mechanisms as the paper has them (Eqs. 12-14, 19, 21, Table 7), written out
 # so that the study does not depend on DEPOConfig's defaults.
@@ -221,6 +222,17 @@ def _variants():
     # gets the same looser trust region as depo-default-kltarget10.
     v["ppo-kltarget10"] = ("PPO", {**PPO_BASE, "kl_target": 0.1})
     v["ppo-noclip"] = ("PPO", {**PPO_BASE, "grad_clip": None})
+    # Round 4 (after the confirmation of kl_target 0.1: ahead at 300k, behind at 1M, its
+    # in-training evaluations swinging late): Adam's step annealed linearly to 0 over the
+    # confirmation's 1M env steps (RLlib's piecewise lr schedule), as OpenAI baselines'
+    # ppo2 and CleanRL anneal MuJoCo PPO's. PPO gets the same schedule: the shared
+    # settings are PPO's, so annealing counts for DEPO only against PPO annealed too.
+    annealed = [[0, BASE["lr"]], [CONFIRMATION_STEPS, 0.0]]
+    v["depo-default-kltarget10-lranneal"] = (
+        "DEPO",
+        {**default, "kl_target": 0.1, "lr": annealed},
+    )
+    v["ppo-lranneal"] = ("PPO", {**PPO_BASE, "lr": annealed})
     v["ippo"] = ("IPPO", dict(PPO_BASE))
     return v
 
@@ -286,7 +298,7 @@ PHASES = {
     },
     "confirmation": {
         "envs": ("Hopper", "Walker2d"),
-        "steps": 1_000_000,
+        "steps": CONFIRMATION_STEPS,
         "seeds": (0, 1, 2),
         "eval_every": 100,  # iterations (200k env steps): curves only
         # A trial takes ~85 min here, a session fits ~3-4: one experiment per seed, run
@@ -294,8 +306,17 @@ PHASES = {
         # defaults against PPO on one env and seed first) rather than 3 seeds of one.
         "per_seed": True,
         # depo-default-kltarget10 (added 2026-12-17): round 3's best screening variant
-        # (kl_target 0.1 on the defaults); it runs after the four the confirmation began with.
-        "variants": ("depo", "ppo", "ippo", "depo-paper", "depo-default-kltarget10"),
+        # (kl_target 0.1 on the defaults), run on seeds 0-1 (seed 2 cannot change its
+        # verdict); round 4's annealed pair runs before it, DEPO with PPO.
+        "variants": (
+            "depo",
+            "ppo",
+            "ippo",
+            "depo-paper",
+            "depo-default-kltarget10-lranneal",
+            "ppo-lranneal",
+            "depo-default-kltarget10",
+        ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
     },
