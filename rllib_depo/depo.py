@@ -26,9 +26,7 @@ from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.ppo.ppo import PPO, PPOConfig
 from ray.rllib.core import (
-    COMPONENT_ENV_TO_MODULE_CONNECTOR,
     COMPONENT_LEARNER_GROUP,
-    COMPONENT_MODULE_TO_ENV_CONNECTOR,
     COMPONENT_RL_MODULE,
     DEFAULT_MODULE_ID,
 )
@@ -57,6 +55,7 @@ from rllib_depo.names import (
     OBSERVATION_FILTERS,
     REMOTE_RESUME_STATE_KEY,
 )
+from rllib_depo.observation_filter import sync_evaluation_connector_states
 from rllib_depo.spaces import probe_module_spaces
 
 logger = logging.getLogger(__name__)
@@ -842,7 +841,7 @@ class DEPO(PPO):
         ``env_runners`` repeats the configured aggregation's, so RLlib-style keys
         (``evaluation/env_runners/episode_return_mean``) keep working.
         """
-        self._sync_local_eval_connector_states()
+        sync_evaluation_connector_states(self)  # RLlib 2.61 loses them (see there)
         results: Dict[str, Any] = {}
         k = self.config.num_policies
         # The configured aggregation goes last, so that only its episodes stay in
@@ -867,23 +866,6 @@ class DEPO(PPO):
             self._set_eval_policy_mode(None)
         results[ENV_RUNNER_RESULTS] = results[configured]
         return results
-
-    def _sync_local_eval_connector_states(self) -> None:
-        """Gives a local evaluation env runner the training connector states.
-
-        RLlib 2.61 syncs connector states (e.g. `MeanStdFilter` statistics) to
-        remote evaluation env runners only: with ``evaluation_num_env_runners=0``
-        its sync returns early ("the local runner holds the reference state"),
-        which is true of a training group but not of the evaluation group's own
-        local runner, so it would evaluate with statistics of its own.
-        """
-        group = self.eval_env_runner_group
-        if group is None or group.num_remote_env_runners() > 0 or group.local_env_runner is None:
-            return
-        if self.env_runner is None:
-            return
-        components = [COMPONENT_ENV_TO_MODULE_CONNECTOR, COMPONENT_MODULE_TO_ENV_CONNECTOR]
-        group.local_env_runner.set_state(self.env_runner.get_state(components=components))
 
     def set_selected_members(self, member_returns) -> Dict[str, int]:
         """Chooses the "elite" (best) and "median" members from per-member returns.

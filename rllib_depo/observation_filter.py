@@ -9,9 +9,12 @@ algorithm (RLlib's PPO built by `ppo_config_like`, a YAML tuned example with
 ``run: PPO``) `install_mean_std_filter` puts the same piece into the config.
 
 Either way training env runners update the running mean and std; evaluation
-env runners only apply the statistics RLlib syncs to them from training
-(``update_stats=False``), so evaluating never moves them. The filter's state is
-part of every env runner's state, hence of checkpoints and exact resume.
+env runners only apply the training statistics (``update_stats=False``), so
+evaluating never moves them. RLlib 2.61 does not deliver those statistics to
+evaluation env runners (`sync_evaluation_connector_states` says why and does it):
+DEPO and IPPO call it in ``evaluate``, and `install_mean_std_filter` adds it as an
+``on_evaluate_start`` callback for other algorithms. The filter's state is part of
+every env runner's state, hence of checkpoints and exact resume.
 """
 
 from typing import Any, Callable, Dict, List, Optional
@@ -60,6 +63,52 @@ class MeanStdFilterConnector:
         return f"MeanStdFilterConnector(inner={self.inner!r}, update_stats={self.update_stats})"
 
 
+def sync_evaluation_connector_states(algorithm) -> None:
+    """Gives every evaluation env runner the training connector states (e.g. the
+    `MeanStdFilter` statistics), before it samples.
+
+    RLlib 2.61's ``Algorithm.evaluate`` loses them in both layouts:
+    - a local evaluation runner (``evaluation_num_env_runners=0``): its sync returns
+      early ("the local runner holds the reference state"), true of a training group
+      but not of the evaluation group's own local runner;
+    - remote evaluation runners: it sends the weights and then the connector states as
+      two asynchronous requests, and with ``max_requests_in_flight_per_env_runner=1``
+      (the default) the actor manager drops the second while the first is in flight,
+      so the runners evaluate with their initial (zero-count) statistics.
+    The training group's local runner holds the merged training state; this sets it on
+    the evaluation runners with blocking calls, ordered after the weights.
+    """
+    from ray.rllib.core import COMPONENT_ENV_TO_MODULE_CONNECTOR, COMPONENT_MODULE_TO_ENV_CONNECTOR
+
+    group = getattr(algorithm, "eval_env_runner_group", None)
+    source = algorithm.env_runner
+    if group is None or source is None:
+        return
+    state = source.get_state(
+        components=[COMPONENT_ENV_TO_MODULE_CONNECTOR, COMPONENT_MODULE_TO_ENV_CONNECTOR]
+    )
+    if group.local_env_runner is not None:
+        group.local_env_runner.set_state(state)
+    if group.num_remote_env_runners() > 0:
+        group.foreach_env_runner(lambda runner: runner.set_state(state), local_env_runner=False)
+
+
+def sync_evaluation_filter(*, algorithm, **kwargs) -> None:
+    """``on_evaluate_start`` callback: `sync_evaluation_connector_states` (RLlib calls it
+    after its own, lost, sync and before the evaluation episodes)."""
+    sync_evaluation_connector_states(algorithm)
+
+
+def _with_evaluation_sync(callbacks) -> List[Any]:
+    """The user's ``on_evaluate_start`` callbacks (None, one or a list) and ours, once."""
+    fns = (
+        []
+        if callbacks is None
+        else (list(callbacks) if isinstance(callbacks, (list, tuple)) else [callbacks])
+    )
+    return fns if sync_evaluation_filter in fns else fns + [sync_evaluation_filter]
+
+
 def install_mean_std_filter(config):
     """Adds the filter to ``config``'s env runners (after the user's connector pieces),
     updating in training and frozen in evaluation; returns ``config``.
@@ -67,6 +116,7 @@ def install_mean_std_filter(config):
     For algorithms that do not honour ``observation_filter`` on the new stack
     (everything but DEPO and IPPO). Installing twice does nothing more.
     """
+    config.callbacks_on_evaluate_start = _with_evaluation_sync(config.callbacks_on_evaluate_start)
     inner = config._env_to_module_connector
     if isinstance(inner, MeanStdFilterConnector):
         return config
@@ -89,9 +139,11 @@ def mean_std_filter_settings(settings: Dict[str, Any]) -> Dict[str, Any]:
     twice does nothing more.
     """
     inner = settings.get("_env_to_module_connector", settings.get("env_to_module_connector"))
+    sync = _with_evaluation_sync(settings.get("callbacks_on_evaluate_start"))
     if isinstance(inner, MeanStdFilterConnector):
-        return dict(settings)
+        return {**settings, "callbacks_on_evaluate_start": sync}
     out = {k: v for k, v in settings.items() if k != "env_to_module_connector"}
+    out["callbacks_on_evaluate_start"] = sync
     out["_env_to_module_connector"] = MeanStdFilterConnector(inner, update_stats=True)
     out["evaluation_config"] = _frozen_in_evaluation(settings.get("evaluation_config"), inner)
     return out

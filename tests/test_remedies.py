@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import numpy_member_forward, small_depo_config
-from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core import COMPONENT_ENV_TO_MODULE_CONNECTOR, DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 
@@ -363,6 +363,35 @@ def test_local_evaluation_runner_gets_the_training_filter_statistics(ray_session
         assert _filter_count(policy.runner) == trained  # evaluating does not update it
     finally:
         policy.close()
+
+
+@pytest.mark.parametrize("algo_name", ["DEPO", "PPO"])
+def test_remote_evaluation_runners_get_the_training_filter_statistics(ray_session, algo_name):
+    """RLlib 2.61 sends remote evaluation runners the weights and then the connector
+    states as two asynchronous requests and drops the second (one request in flight per
+    runner), so they would evaluate with an empty filter: DEPO's evaluation and, for
+    RLlib's PPO, the ``on_evaluate_start`` callback of `install_mean_std_filter` set
+    them. Reference: the training runner's own statistics, after evaluating."""
+    config = (
+        small_depo_config(env=ENV, k=K, batch=300)
+        .env_runners(observation_filter="MeanStdFilter")
+        .evaluation(evaluation_interval=1, evaluation_duration=1, evaluation_num_env_runners=1)
+    )
+    algo = (ppo_config_like(config) if algo_name == "PPO" else config).build_algo()
+    try:
+        for _ in range(2):
+            algo.train()
+            trained = _filter_count(algo.env_runner)
+            assert trained >= 300
+            states = algo.eval_env_runner_group.foreach_env_runner(
+                "get_state",
+                kwargs={"components": [COMPONENT_ENV_TO_MODULE_CONNECTOR]},
+                local_env_runner=False,
+            )
+            filters = [s[COMPONENT_ENV_TO_MODULE_CONNECTOR]["MeanStdFilter"] for s in states]
+            assert [f[None]["running_stats"][0]["num_pushes"] for f in filters] == [trained]
+    finally:
+        algo.stop()
 
 
 # ---- bad input -------------------------------------------------------------------
