@@ -867,6 +867,12 @@ class DEPO(PPO):
         results[ENV_RUNNER_RESULTS] = results[configured]
         return results
 
+    def _sync_local_eval_connector_states(self) -> None:
+        """Kept so that checkpoints that name this method (written before the sync moved
+        to `rllib_depo.observation_filter.sync_evaluation_connector_states`, which now
+        serves local and remote evaluation runners alike) still load."""
+        sync_evaluation_connector_states(self)
+
     def set_selected_members(self, member_returns) -> Dict[str, int]:
         """Chooses the "elite" (best) and "median" members from per-member returns.
 

@@ -72,3 +72,35 @@ def test_evaluation_scores_exactly_the_chosen_policies(ray_session, policies, sc
     for name in scored:
         assert ev[name]["num_episodes"] == 1, name  # evaluation_duration episodes each
         assert ev[name][EPISODE_RETURN_MEAN] > 0, name
+
+
+# Checkpoints the learning study committed, written by earlier versions of this package
+# (2026-12-16 and 2026-12-17): a checkpoint pickles names of DEPO's methods, so renaming
+# or removing one breaks loading them.
+STUDY_CHECKPOINTS = [
+    "benchmarks/study/confirmation/final/hopper-depo-seed0.tar.gz",
+    "benchmarks/study/confirmation/final/hopper-depo-default-kltarget10-seed0.tar.gz",
+]
+
+
+@pytest.mark.parametrize("archive", STUDY_CHECKPOINTS)
+def test_checkpoints_of_earlier_versions_still_load_and_act(tmp_path, archive):
+    import glob
+    import math
+    import os
+    import tarfile
+
+    from rllib_depo.tools.evaluation import CheckpointPolicy
+
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), archive)
+    with tarfile.open(root) as tar:
+        tar.extractall(tmp_path, filter="data")
+    (ckpt,) = glob.glob(str(tmp_path / "*" / "*" / "checkpoint_*"))
+    policy = CheckpointPolicy(ckpt, seed=10_000)
+    try:
+        assert policy.is_depo
+        run = policy.run(1, aggregation="average")
+        # A trained Hopper policy: finite and well above a random one (about 20).
+        assert math.isfinite(run.mean) and run.mean > 200
+    finally:
+        policy.close()
