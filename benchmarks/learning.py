@@ -349,8 +349,9 @@ def make_config(env: str, variant: str, eval_every):
         .evaluation(
             evaluation_interval=eval_every,
             evaluation_duration=3,
-            # A remote evaluation runner: RLlib syncs MeanStdFilter statistics only to
-            # remote ones (PPO has no fix for a local one; DEPO has, see DEPO.evaluate).
+            # One remote evaluation runner. It gets the training MeanStdFilter statistics
+            # from rllib_depo's sync (observation_filter.sync_evaluation_connector_states);
+            # RLlib's own sync lost them until 2026-12-18 (docs/learning.md, protocol).
             evaluation_num_env_runners=1 if eval_every else 0,
         )
     )

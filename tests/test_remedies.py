@@ -365,17 +365,25 @@ def test_local_evaluation_runner_gets_the_training_filter_statistics(ray_session
         policy.close()
 
 
+@pytest.mark.parametrize("eval_runners", [1, 0])
 @pytest.mark.parametrize("algo_name", ["DEPO", "PPO"])
-def test_remote_evaluation_runners_get_the_training_filter_statistics(ray_session, algo_name):
+def test_evaluation_runners_get_the_training_filter_statistics(
+    ray_session, algo_name, eval_runners
+):
     """RLlib 2.61 sends remote evaluation runners the weights and then the connector
     states as two asynchronous requests and drops the second (one request in flight per
-    runner), so they would evaluate with an empty filter: DEPO's evaluation and, for
-    RLlib's PPO, the ``on_evaluate_start`` callback of `install_mean_std_filter` set
-    them. Reference: the training runner's own statistics, after evaluating."""
+    runner), and skips a local evaluation runner, so either would evaluate with an empty
+    filter: DEPO's evaluation and, for RLlib's PPO, the ``on_evaluate_start`` callback
+    of `install_mean_std_filter` set them. Reference: the training runner's own
+    statistics, after evaluating."""
     config = (
         small_depo_config(env=ENV, k=K, batch=300)
         .env_runners(observation_filter="MeanStdFilter")
-        .evaluation(evaluation_interval=1, evaluation_duration=1, evaluation_num_env_runners=1)
+        .evaluation(
+            evaluation_interval=1,
+            evaluation_duration=1,
+            evaluation_num_env_runners=eval_runners,
+        )
     )
     algo = (ppo_config_like(config) if algo_name == "PPO" else config).build_algo()
     try:
@@ -383,6 +391,9 @@ def test_remote_evaluation_runners_get_the_training_filter_statistics(ray_sessio
             algo.train()
             trained = _filter_count(algo.env_runner)
             assert trained >= 300
+            if not eval_runners:
+                assert _filter_count(algo.eval_env_runner) == trained
+                continue
             states = algo.eval_env_runner_group.foreach_env_runner(
                 "get_state",
                 kwargs={"components": [COMPONENT_ENV_TO_MODULE_CONNECTOR]},
