@@ -365,8 +365,8 @@ def test_local_evaluation_runner_gets_the_training_filter_statistics(ray_session
         policy.close()
 
 
-@pytest.mark.parametrize("eval_runners", [1, 0])
-@pytest.mark.parametrize("algo_name", ["DEPO", "PPO"])
+# DEPO with a local evaluation runner: test_local_evaluation_runner_gets_the_training_filter_statistics.
+@pytest.mark.parametrize("algo_name, eval_runners", [("DEPO", 1), ("PPO", 1), ("PPO", 0)])
 def test_evaluation_runners_get_the_training_filter_statistics(
     ray_session, algo_name, eval_runners
 ):
