@@ -23,6 +23,15 @@ the exact bytes of the learner's parameters and optimizer state.
     python benchmarks/throughput.py --sweep              # K and env-runner scaling
     python benchmarks/throughput.py --mechanisms default # DEPOConfig()'s mechanisms
     python benchmarks/throughput.py --iterations 2 --train-batch-size 2000
+    python benchmarks/throughput.py --profile            # where the learner's time goes
+
+``--profile`` times one learner update per algorithm without the profiler and then
+profiles the next one with ``torch.profiler`` (the learner runs in this process), and
+prints where the update's wall time goes: the self CPU time of the matmuls, fused
+Adam, copies / casts / concatenations, every other torch op, the autograd engine's
+and other scopes' own time, and what is left outside any torch op (Python: RLlib's
+connectors and batching, DEPO's loss code). With a GPU learner the op times are the
+host's (launch) time, not the kernels'.
 """
 
 import argparse
@@ -283,6 +292,83 @@ def measure_memory(a):
     return out
 
 
+MATMUL_OPS = {"aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", "aten::addbmm"}
+ADAM_OPS = {"aten::_fused_adam_", "aten::_fused_adamw_"}
+COPY_OPS = {"aten::copy_", "aten::_to_copy", "aten::cat", "aten::clone", "aten::contiguous"}
+PROFILE_KINDS = ("matmul", "adam", "copy/cast/cat", "other ops", "engine/scopes", "outside ops")
+
+
+def op_breakdown(key_averages, wall_s):
+    """Seconds of one update by kind, from ``torch.profiler``'s ``key_averages()``.
+
+    Self times do not overlap, so they add up to the time covered by profiled
+    events; the rest of ``wall_s`` ran outside any torch op. Also returns the
+    number of aten op calls.
+    """
+    seconds = dict.fromkeys(PROFILE_KINDS, 0.0)
+    calls = 0
+    for e in key_averages:
+        s = e.self_cpu_time_total / 1e6
+        if not e.key.startswith("aten::"):
+            seconds["engine/scopes"] += s
+            continue
+        calls += e.count
+        if e.key in MATMUL_OPS:
+            seconds["matmul"] += s
+        elif e.key in ADAM_OPS:
+            seconds["adam"] += s
+        elif e.key in COPY_OPS:
+            seconds["copy/cast/cat"] += s
+        else:
+            seconds["other ops"] += s
+    seconds["outside ops"] = max(wall_s - sum(seconds.values()), 0.0)
+    return seconds, calls
+
+
+def profile_learners(args):
+    """One unprofiled and one profiled learner update of PPO and each DEPO precision."""
+    import torch
+
+    minibatches = args.num_epochs * -(-args.train_batch_size // args.minibatch_size)
+    print(
+        f"{args.env}, batch {args.train_batch_size}, minibatch {args.minibatch_size}, "
+        f"{args.num_epochs} epochs (~{minibatches} minibatches), K={args.num_policies}, "
+        f"{args.mechanisms} mechanisms; the third iteration's learner update, profiled",
+        flush=True,
+    )
+    header = f"{'':11s}{'update s':>9s}{'profiled':>9s}" + "".join(
+        f"{k:>15s}" for k in PROFILE_KINDS
+    )
+    rows = []
+    for name, config in make_configs(args).items():
+        algo = config.build_algo()
+        try:
+            learner = _Stopwatch(algo.learner_group.update)
+            algo.learner_group.update = learner
+            algo.train()  # warm-up
+            learner.take()
+            algo.train()
+            plain = learner.take()
+            with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+                algo.train()
+            profiled = learner.take()
+            seconds, calls = op_breakdown(prof.key_averages(), profiled)
+        finally:
+            algo.stop()
+        rows.append(
+            f"{name:11s}{plain:9.2f}{profiled:9.2f}"
+            + "".join(
+                f"{seconds[k]:9.2f} {100 * seconds[k] / profiled:4.0f}%" for k in PROFILE_KINDS
+            )
+            + f"   {calls / minibatches:.0f} aten calls / minibatch"
+        )
+        print(rows[-1], flush=True)
+    print("\nSeconds (and share of the profiled update) by kind:")
+    print(header)
+    for row in rows:
+        print(row)
+
+
 def run_one(args, num_policies, num_env_runners):
     a = argparse.Namespace(**vars(args))
     a.num_policies, a.num_env_runners = num_policies, num_env_runners
@@ -339,6 +425,11 @@ def main(argv=None):
         help="DEPO's mechanisms: the paper's (default; diversity on, own-row critics) or "
         "DEPOConfig()'s (no diversity, critics on the shared batch), at the sizes given",
     )
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="profile one learner update per algorithm (see the module docstring); times nothing else",
+    )
     p.add_argument("--memory-probe", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.iterations < 1:
@@ -368,6 +459,9 @@ def main(argv=None):
     try:
         if args.memory_probe:
             memory_probe(args)
+            return
+        if args.profile:
+            profile_learners(args)
             return
         if not args.sweep:
             run_one(args, args.num_policies, args.num_env_runners)
