@@ -352,9 +352,19 @@ def profile_learners(args):
             with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
                 algo.train()
             profiled = learner.take()
-            seconds, calls = op_breakdown(prof.key_averages(), profiled)
+            averages = prof.key_averages()
+            seconds, calls = op_breakdown(averages, profiled)
         finally:
             algo.stop()
+        top = sorted(
+            (e for e in averages if e.key.startswith("aten::") and e.key not in MATMUL_OPS),
+            key=lambda e: -e.self_cpu_time_total,
+        )[:8]
+        print(
+            f"{name}: the largest ops besides matmuls (self CPU s, calls): "
+            + ", ".join(f"{e.key[6:]} {e.self_cpu_time_total / 1e6:.2f} ({e.count})" for e in top),
+            flush=True,
+        )
         rows.append(
             f"{name:11s}{plain:9.2f}{profiled:9.2f}"
             + "".join(
