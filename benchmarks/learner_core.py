@@ -9,6 +9,13 @@ interleaved with the others, medians of ``--repeats`` rounds of ``--steps`` step
 
     python benchmarks/learner_core.py                        # CPU, fp32 and bf16
     python benchmarks/learner_core.py --device cuda          # a GPU
+    python benchmarks/learner_core.py --compile              # also DEPO with torch.compile'd networks
+
+``--compile`` adds DEPO with each ensemble network wrapped in ``torch.compile``
+(inductor: the bias adds and activations, forward and backward, fused into generated
+kernels around the matmuls; the same maths, rounding may differ in the last bits),
+to show what fusing the elementwise work would save. Compilation happens in the
+warm-up round.
 
 RLlib's per-minibatch overhead (connector, batching, metrics) is not in these
 figures; `benchmarks/throughput.py` measures the whole learner.
@@ -38,12 +45,18 @@ objectives = _load("depo_objectives", "objectives.py")
 EnsembleMLP = _load("depo_ensemble_mlp", os.path.join("torch", "ensemble_mlp.py")).EnsembleMLP
 
 
-def make_step(k, hidden, obs_dim, act_dim, batch, device, precision, depo):
-    """One minibatch update as a closure; ``depo=False`` is PPO (K=1, one pass)."""
+def make_step(k, hidden, obs_dim, act_dim, batch, device, precision, depo, compiled=False):
+    """One minibatch update as a closure; ``depo=False`` is PPO (K=1, one pass);
+    ``compiled``: the networks run through ``torch.compile``."""
     k = k if depo else 1
     actor = EnsembleMLP(k, obs_dim, [hidden, hidden], act_dim, "relu").to(device)
     critic = EnsembleMLP(k, obs_dim, [hidden, hidden], 1, "relu").to(device)
     dvn = EnsembleMLP(k, obs_dim, [hidden, hidden], 1, "relu").to(device) if depo else None
+    # Compiled callables share the modules' parameters; the optimizer sees the same tensors.
+    run_actor, run_critic, run_dvn = (
+        (torch.compile(m, dynamic=False) if compiled and m is not None else m)
+        for m in (actor, critic, dvn)
+    )
     log_std = torch.zeros(k, act_dim, device=device, requires_grad=True)
     actor_params = list(actor.parameters()) + [log_std]
     other_params = list(critic.parameters()) + (list(dvn.parameters()) if depo else [])
@@ -61,9 +74,9 @@ def make_step(k, hidden, obs_dim, act_dim, batch, device, precision, depo):
 
     def step():
         with autocast:
-            means = actor(obs).float()
-            values = critic(obs).float().squeeze(-1)
-            dvn_values = dvn(obs).float().squeeze(-1) if depo else None
+            means = run_actor(obs).float()
+            values = run_critic(obs).float().squeeze(-1)
+            dvn_values = run_dvn(obs).float().squeeze(-1) if depo else None
         logp = objectives.gaussian_log_prob(actions[None], means, log_std[:, None, :])
         ratio = torch.exp((logp - old_logp[None]).clamp(max=20.0))
         if depo:
@@ -108,16 +121,20 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=1024, help="minibatch rows (paper: 1024)")
     p.add_argument("--steps", type=int, default=20, help="minibatch steps per timed round")
     p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--compile", action="store_true", help="also DEPO with torch.compile'd networks")
     args = p.parse_args(argv)
     device = torch.device(args.device)
     variants = {
-        "PPO fp32": ("fp32", False),
-        "DEPO fp32": ("fp32", True),
-        "DEPO bf16": ("bf16", True),
+        "PPO fp32": ("fp32", False, False),
+        "DEPO fp32": ("fp32", True, False),
+        "DEPO bf16": ("bf16", True, False),
     }
+    if args.compile:
+        variants["DEPO fp32 compiled"] = ("fp32", True, True)
+        variants["DEPO bf16 compiled"] = ("bf16", True, True)
     steps = {
-        n: make_step(args.k, args.hidden, 11, 3, args.batch, device, prec, depo)
-        for n, (prec, depo) in variants.items()
+        n: make_step(args.k, args.hidden, 11, 3, args.batch, device, prec, depo, compiled)
+        for n, (prec, depo, compiled) in variants.items()
     }
     times = {n: [] for n in variants}
     for _ in range(args.repeats + 1):  # the first round warms up
@@ -141,7 +158,7 @@ def main(argv=None):
     ppo = statistics.median(times["PPO fp32"][1:])
     for n, t in times.items():
         m = statistics.median(t[1:])
-        print(f"{n:10s} {m * 1e3:8.2f} ms / minibatch   {m / ppo:5.2f}x PPO fp32")
+        print(f"{n:18s} {m * 1e3:8.2f} ms / minibatch   {m / ppo:5.2f}x PPO fp32")
 
 
 if __name__ == "__main__":
