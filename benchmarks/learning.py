@@ -1109,7 +1109,8 @@ def paired_table(rows, phase: str) -> str:
     sel = [r for r in rows if r["phase"] == phase and r.get(EPISODES)]
     if not sel:
         return ""
-    ppo = {(r["env"], r["seed"]): r[EPISODES]["policy"] for r in sel if r["algo"] == "PPO"}
+    # The comparison is with plain PPO ("ppo"), not its variants (ppo-kltarget10, ...).
+    ppo = {(r["env"], r["seed"]): r[EPISODES]["policy"] for r in sel if r["preset"] == "ppo"}
 
     def fmt(xs):
         m, se = _mean_se(xs)
