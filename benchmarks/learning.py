@@ -316,6 +316,12 @@ PHASES = {
             "depo-default-kltarget10-lranneal",
             "ppo-lranneal",
             "depo-default-kltarget10",
+            # Added 2026-12-18: screening round 5's leave-one-out depo-all-no-klown (the
+            # observation filter, bounded diversity, separate clips and tau 0.05 on the
+            # paper's mechanisms) reached 1.00 of PPO at 300k, the default 0.81. Run before
+            # the remaining leave-one-outs: each of those keeps kl_reference="own", which
+            # sank depo-all (their first, depo-all-no-obsnorm, scored 0.27).
+            "depo-all-no-klown",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
