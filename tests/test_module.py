@@ -247,3 +247,36 @@ def test_forward_train_runs_the_dvns_only_where_the_loss_uses_them():
     bad = DEPOConfig.paper().environment("Pendulum-v1").rl_module(model_config={"train_dvn": False})
     with pytest.raises(ValueError, match="train_dvn.*use_diversity=True"):
         bad.validate()
+
+
+@pytest.mark.parametrize("shared_input", [True, False])
+def test_relu_ensemble_weight_gradients_match_numpy_backprop(shared_input):
+    """The fused layer (baddbmm with the bias inside) and in-place ReLU give member k's
+    weight and bias gradients of sum(out * G) as hand-derived backprop in numpy does."""
+    from rllib_depo.torch.ensemble_mlp import EnsembleMLP
+
+    torch.manual_seed(3)
+    k_members, b = 3, 7
+    net = EnsembleMLP(k_members, 4, [6, 5], 2, "relu")
+    assert net.net[1].inplace
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(b, 4) if shared_input else (k_members, b, 4))
+    g = rng.normal(size=(k_members, b, 2))
+    out = net(torch.as_tensor(x, dtype=torch.float32))
+    grads = torch.autograd.grad(
+        (out * torch.as_tensor(g, dtype=torch.float32)).sum(), list(net.parameters())
+    )
+    for k in range(k_members):
+        ws = [lin.weight.detach().numpy()[k].astype(np.float64) for lin in net.net[::2]]
+        bs = [lin.bias.detach().numpy()[k, 0].astype(np.float64) for lin in net.net[::2]]
+        h = [x if shared_input else x[k]]
+        for i, (w, bias) in enumerate(zip(ws, bs)):
+            z = h[-1] @ w + bias
+            h.append(np.maximum(z, 0.0) if i < len(ws) - 1 else z)
+        np.testing.assert_allclose(out[k].detach().numpy(), h[-1], rtol=1e-5, atol=1e-5)
+        delta, expected = g[k], []
+        for i in reversed(range(len(ws))):
+            expected = [h[i].T @ delta, delta.sum(0, keepdims=True)] + expected
+            delta = (delta @ ws[i].T) * (h[i] > 0)
+        for got, want in zip(grads, expected):
+            np.testing.assert_allclose(got[k].numpy(), want, rtol=1e-4, atol=1e-5)

@@ -48,9 +48,13 @@ class EnsembleLinear(nn.Module):
         nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # x: (B, in) shared by all members, or (K, B, in) one slice per member.
+        # x: (B, in) shared by all members (a broadcast view, no copy), or (K, B, in)
+        # one slice per member. baddbmm adds the bias inside the matmul: one pass over
+        # the (K, B, out) output fewer than matmul + add, and under bf16 autocast the
+        # output stays bf16 (matmul + an fp32 bias would promote it to fp32 and cast
+        # it back for the next layer, forward and backward).
         if x.dim() == 2:
-            return torch.matmul(x, self.weight) + self.bias
+            x = x.expand(self.weight.shape[0], -1, -1)
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -71,7 +75,12 @@ class EnsembleMLP(nn.Module):
         for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
             layers.append(EnsembleLinear(num_policies, n_in, n_out))
             if i < len(sizes) - 2:
-                layers.append(activation_module(activation))
+                act = activation_module(activation)
+                if isinstance(act, nn.ReLU):
+                    # In place on the fresh baddbmm output (its backward does not need
+                    # it): one (K, B, hidden) tensor fewer to allocate and stream.
+                    act = nn.ReLU(inplace=True)
+                layers.append(act)
         self.net = nn.Sequential(*layers)
         self.num_policies = num_policies
 
