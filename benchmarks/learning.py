@@ -190,6 +190,17 @@ def _variants():
             "DEPO",
             {**PAPER, **{k: x for k, x in ALL.items() if k not in remedy}},
         )
+    # Which remedy carries depo-all-no-klown: it without one more (kl_reference stays
+    # "behaviour" in all of these).
+    for name, remedy in REMEDIES.items():
+        if name != "klown":
+            v[f"depo-all-no-klown-no-{name}"] = (
+                "DEPO",
+                {
+                    **PAPER,
+                    **{k: x for k, x in ALL.items() if k not in remedy and k != "kl_reference"},
+                },
+            )
     v["depo-obs-nodiv"] = ("DEPO", {**OBS, "use_diversity": False})
     v["depo-obs-nodiv-sc"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC})
     v["depo-obs-bounded-sc"] = ("DEPO", {**OBS, **REMEDIES["bounded"], **SHARED_CRITIC})
@@ -275,6 +286,12 @@ PHASES = {
             # all but one
             "depo-all-no-obsnorm",
             "depo-all-no-klown",
+            # added 2026-12-18: all but klown and one more (which remedy carries
+            # depo-all-no-klown), before the remaining all-but-ones, which keep klown
+            "depo-all-no-klown-no-obsnorm",
+            "depo-all-no-klown-no-bounded",
+            "depo-all-no-klown-no-clipnet",
+            "depo-all-no-klown-no-tau05",
             "depo-all-no-bounded",
             "depo-all-no-clipnet",
             "depo-all-no-tau05",
@@ -320,7 +337,7 @@ PHASES = {
             # observation filter, bounded diversity, separate clips and tau 0.05 on the
             # paper's mechanisms) reached 1.00 of PPO at 300k, the default 0.81. Run before
             # the remaining leave-one-outs: each of those keeps kl_reference="own", which
-            # sank depo-all (their first, depo-all-no-obsnorm, scored 0.27).
+            # sank depo-all (their first, depo-all-no-obsnorm, scored 0.20).
             "depo-all-no-klown",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
