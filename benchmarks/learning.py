@@ -201,6 +201,14 @@ def _variants():
                     **{k: x for k, x in ALL.items() if k not in remedy and k != "kl_reference"},
                 },
             )
+    # Added 2026-12-18, after depo-all-no-klown's first 1M seed fell behind the default:
+    # the same with every critic on the whole shared batch, the default's one mechanism
+    # it lacks. So it is DEPOConfig()'s default with the diversity regularisation back
+    # on (bounded, tau 0.05) and separate clips: can diversity join the default?
+    v["depo-all-no-klown-sc"] = (
+        "DEPO",
+        {**PAPER, **{k: x for k, x in ALL.items() if k != "kl_reference"}, **SHARED_CRITIC},
+    )
     v["depo-obs-nodiv"] = ("DEPO", {**OBS, "use_diversity": False})
     v["depo-obs-nodiv-sc"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC})
     v["depo-obs-bounded-sc"] = ("DEPO", {**OBS, **REMEDIES["bounded"], **SHARED_CRITIC})
@@ -286,6 +294,8 @@ PHASES = {
             # all but one
             "depo-all-no-obsnorm",
             "depo-all-no-klown",
+            # added 2026-12-18: depo-all-no-klown with critics on the shared batch
+            "depo-all-no-klown-sc",
             # added 2026-12-18: all but klown and one more (which remedy carries
             # depo-all-no-klown), before the remaining all-but-ones, which keep klown
             "depo-all-no-klown-no-obsnorm",
