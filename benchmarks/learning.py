@@ -349,6 +349,9 @@ PHASES = {
             # the remaining leave-one-outs: each of those keeps kl_reference="own", which
             # sank depo-all (their first, depo-all-no-obsnorm, scored 0.20).
             "depo-all-no-klown",
+            # Added 2026-12-18: depo-all-no-klown-sc (the default with bounded diversity,
+            # tau 0.05 and separate clips) led the screening's diversity variants at 300k.
+            "depo-all-no-klown-sc",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
