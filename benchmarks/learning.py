@@ -192,23 +192,18 @@ def _variants():
         )
     # Which remedy carries depo-all-no-klown: it without one more (kl_reference stays
     # "behaviour" in all of these).
+    no_klown = v["depo-all-no-klown"][1]
     for name, remedy in REMEDIES.items():
         if name != "klown":
             v[f"depo-all-no-klown-no-{name}"] = (
                 "DEPO",
-                {
-                    **PAPER,
-                    **{k: x for k, x in ALL.items() if k not in remedy and k != "kl_reference"},
-                },
+                {**no_klown, **{k: PAPER[k] for k in remedy}},
             )
     # Added 2026-12-18, after depo-all-no-klown's first 1M seed fell behind the default:
     # the same with every critic on the whole shared batch, the default's one mechanism
     # it lacks. So it is DEPOConfig()'s default with the diversity regularisation back
     # on (bounded, tau 0.05) and separate clips: can diversity join the default?
-    v["depo-all-no-klown-sc"] = (
-        "DEPO",
-        {**PAPER, **{k: x for k, x in ALL.items() if k != "kl_reference"}, **SHARED_CRITIC},
-    )
+    v["depo-all-no-klown-sc"] = ("DEPO", {**no_klown, **SHARED_CRITIC})
     v["depo-obs-nodiv"] = ("DEPO", {**OBS, "use_diversity": False})
     v["depo-obs-nodiv-sc"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC})
     v["depo-obs-bounded-sc"] = ("DEPO", {**OBS, **REMEDIES["bounded"], **SHARED_CRITIC})

@@ -11,7 +11,9 @@ import torch
 from torch import nn
 
 _ACTIVATIONS: Dict[str, Callable[[], nn.Module]] = {
-    "relu": nn.ReLU,
+    # In place: every activation follows an EnsembleLinear, whose baddbmm output is
+    # fresh and not needed by its backward; one (K, B, hidden) tensor fewer to stream.
+    "relu": lambda: nn.ReLU(inplace=True),
     "tanh": nn.Tanh,
     "elu": nn.ELU,
     "silu": nn.SiLU,
@@ -75,12 +77,7 @@ class EnsembleMLP(nn.Module):
         for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
             layers.append(EnsembleLinear(num_policies, n_in, n_out))
             if i < len(sizes) - 2:
-                act = activation_module(activation)
-                if isinstance(act, nn.ReLU):
-                    # In place on the fresh baddbmm output (its backward does not need
-                    # it): one (K, B, hidden) tensor fewer to allocate and stream.
-                    act = nn.ReLU(inplace=True)
-                layers.append(act)
+                layers.append(activation_module(activation))
         self.net = nn.Sequential(*layers)
         self.num_policies = num_policies
 
