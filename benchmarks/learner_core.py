@@ -10,6 +10,13 @@ interleaved with the others, medians of ``--repeats`` rounds of ``--steps`` step
     python benchmarks/learner_core.py                        # CPU, fp32 and bf16
     python benchmarks/learner_core.py --device cuda          # a GPU
     python benchmarks/learner_core.py --compile              # also DEPO with torch.compile'd networks
+    python benchmarks/learner_core.py --against 7096222      # A/B: this tree's networks against a revision's
+
+``--against REV`` is an A/B of the ensemble networks (`rllib_depo/torch/ensemble_mlp.py`)
+at git revision REV against this tree's, inside the same DEPO step (the rest of the
+step is this tree's), in each precision; it also times a second, separate copy of
+REV's step, an A/A control whose ratio shows the machine's noise floor. A difference
+smaller than the A/A's distance from 1.00 is not shown by the run.
 
 ``--compile`` adds DEPO with each ensemble network wrapped in ``torch.compile``
 (inductor: the bias adds and activations, forward and backward, fused into generated
@@ -24,7 +31,10 @@ figures; `benchmarks/throughput.py` measures the whole learner.
 import argparse
 import importlib.util
 import os
+import random
 import statistics
+import subprocess
+import tempfile
 import time
 
 import torch
@@ -32,26 +42,57 @@ import torch
 PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "rllib_depo")
 
 
-def _load(name, relpath):
-    """A torch-only module of the package, loaded by path: importing `rllib_depo` itself
-    would import Ray, which a bare GPU image lacks."""
-    spec = importlib.util.spec_from_file_location(name, os.path.join(PACKAGE, relpath))
+def _load(name, relpath, path=None):
+    """A torch-only module of the package, loaded by path (``path``: another copy of
+    it): importing `rllib_depo` itself would import Ray, which a bare GPU image lacks."""
+    spec = importlib.util.spec_from_file_location(name, path or os.path.join(PACKAGE, relpath))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
 objectives = _load("depo_objectives", "objectives.py")
-EnsembleMLP = _load("depo_ensemble_mlp", os.path.join("torch", "ensemble_mlp.py")).EnsembleMLP
+MLP_PATH = os.path.join("torch", "ensemble_mlp.py")
+EnsembleMLP = _load("depo_ensemble_mlp", MLP_PATH).EnsembleMLP
 
 
-def make_step(k, hidden, obs_dim, act_dim, batch, device, precision, depo, compiled=False):
+def ensemble_mlp_at(revision):
+    """`EnsembleMLP` as it is at git revision ``revision`` (read with ``git show``)."""
+    root = os.path.dirname(PACKAGE)
+    try:
+        source = subprocess.run(
+            ["git", "show", f"{revision}:rllib_depo/{MLP_PATH}"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    except (OSError, subprocess.CalledProcessError) as error:
+        detail = getattr(error, "stderr", "") or error
+        raise SystemExit(
+            f"--against {revision!r}: cannot read rllib_depo/{MLP_PATH} at that revision "
+            f"({str(detail).strip()}); give a commit of this repository that has the file "
+            "(e.g. `git log --oneline -- rllib_depo/torch/ensemble_mlp.py`)"
+        ) from None
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
+        f.write(source)
+    try:
+        return _load(f"depo_ensemble_mlp_{revision}", MLP_PATH, f.name).EnsembleMLP
+    finally:
+        os.unlink(f.name)
+
+
+def make_step(
+    k, hidden, obs_dim, act_dim, batch, device, precision, depo, compiled=False, mlp=None
+):
     """One minibatch update as a closure; ``depo=False`` is PPO (K=1, one pass);
-    ``compiled``: the networks run through ``torch.compile``."""
+    ``compiled``: the networks run through ``torch.compile``; ``mlp``: the ensemble
+    network class (default: this tree's `EnsembleMLP`)."""
     k = k if depo else 1
-    actor = EnsembleMLP(k, obs_dim, [hidden, hidden], act_dim, "relu").to(device)
-    critic = EnsembleMLP(k, obs_dim, [hidden, hidden], 1, "relu").to(device)
-    dvn = EnsembleMLP(k, obs_dim, [hidden, hidden], 1, "relu").to(device) if depo else None
+    mlp = mlp or EnsembleMLP
+    actor = mlp(k, obs_dim, [hidden, hidden], act_dim, "relu").to(device)
+    critic = mlp(k, obs_dim, [hidden, hidden], 1, "relu").to(device)
+    dvn = mlp(k, obs_dim, [hidden, hidden], 1, "relu").to(device) if depo else None
     # Compiled callables share the modules' parameters; the optimizer sees the same tensors.
     run_actor, run_critic, run_dvn = (
         (torch.compile(m, dynamic=False) if compiled and m is not None else m)
@@ -122,23 +163,40 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20, help="minibatch steps per timed round")
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--compile", action="store_true", help="also DEPO with torch.compile'd networks")
+    p.add_argument(
+        "--against",
+        metavar="REV",
+        help="A/B: DEPO with the ensemble networks of git revision REV against this "
+        "tree's, plus an A/A control (a second copy of REV's step)",
+    )
     args = p.parse_args(argv)
     device = torch.device(args.device)
-    variants = {
-        "PPO fp32": ("fp32", False, False),
-        "DEPO fp32": ("fp32", True, False),
-        "DEPO bf16": ("bf16", True, False),
-    }
+    variants = {"PPO fp32": ("fp32", False, False, None)}
+    if args.against:
+        old = ensemble_mlp_at(args.against)
+        for prec in ("fp32", "bf16"):
+            variants[f"DEPO {prec} {args.against}"] = (prec, True, False, old)
+            variants[f"DEPO {prec} {args.against} A/A"] = (prec, True, False, old)
+            variants[f"DEPO {prec} this tree"] = (prec, True, False, None)
+    else:
+        variants["DEPO fp32"] = ("fp32", True, False, None)
+        variants["DEPO bf16"] = ("bf16", True, False, None)
     if args.compile:
-        variants["DEPO fp32 compiled"] = ("fp32", True, True)
-        variants["DEPO bf16 compiled"] = ("bf16", True, True)
-    steps = {
-        n: make_step(args.k, args.hidden, 11, 3, args.batch, device, prec, depo, compiled)
-        for n, (prec, depo, compiled) in variants.items()
-    }
+        variants["DEPO fp32 compiled"] = ("fp32", True, True, None)
+        variants["DEPO bf16 compiled"] = ("bf16", True, True, None)
+    steps = {}
+    for n, (prec, depo, compiled, mlp) in variants.items():
+        torch.manual_seed(0)  # the same initial weights and data for every variant
+        steps[n] = make_step(
+            args.k, args.hidden, 11, 3, args.batch, device, prec, depo, compiled, mlp
+        )
     times = {n: [] for n in variants}
+    order = random.Random(0)
     for _ in range(args.repeats + 1):  # the first round warms up
-        for name, step in steps.items():
+        names = list(steps)
+        order.shuffle(names)  # no variant always runs first (or after the same one)
+        for name in names:
+            step = steps[name]
             if device.type == "cuda":
                 torch.cuda.synchronize()
             start = time.perf_counter()
@@ -155,10 +213,19 @@ def main(argv=None):
     print(
         f"{name}, torch {torch.__version__}: K={args.k}, {args.hidden}x{args.hidden}, minibatch {args.batch}"
     )
-    ppo = statistics.median(times["PPO fp32"][1:])
-    for n, t in times.items():
-        m = statistics.median(t[1:])
-        print(f"{n:18s} {m * 1e3:8.2f} ms / minibatch   {m / ppo:5.2f}x PPO fp32")
+    median = {n: statistics.median(t[1:]) for n, t in times.items()}
+    width = max(len(n) for n in median)
+    for n, m in median.items():
+        print(
+            f"{n:{width}s} {m * 1e3:8.2f} ms / minibatch   {m / median['PPO fp32']:5.2f}x PPO fp32"
+        )
+    if args.against:
+        for prec in ("fp32", "bf16"):
+            old = median[f"DEPO {prec} {args.against}"]
+            print(
+                f"DEPO {prec}: this tree / {args.against} {median[f'DEPO {prec} this tree'] / old:.3f}"
+                f"   A/A (noise floor) {median[f'DEPO {prec} {args.against} A/A'] / old:.3f}"
+            )
 
 
 if __name__ == "__main__":
