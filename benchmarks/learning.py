@@ -137,6 +137,7 @@ CONFIRMATION_STEPS = 1_000_000  # the confirmation's budget (the issue: >= 1M en
 # so that the study does not depend on DEPOConfig's defaults.
 PAPER = {
     "kl_reference": "behaviour",
+    "kl_adaptation": "penalty",
     "bounded_diversity": False,
     "grad_clip_scope": "member",
     "tau": 0.005,
@@ -228,6 +229,16 @@ def _variants():
             {**default, "kl_target": target},
         )
     v["depo-default-klown"] = ("DEPO", {**default, "kl_reference": "own"})
+    # Added 2026-12-18 (after three 300k leaders lost at 1M): the default's KL
+    # coefficients end the confirmation at 1.1-2.6 (per member, final checkpoints);
+    # PPO's sat at 0.05-0.3 at 300k (ppo-noclip's logs). PPO's rule halves the
+    # coefficient only where the KL is below kl_target / 2, and the KL to the behaviour
+    # member keeps the gap between members that no step of member k removes (it reads
+    # 0.01-0.017 per iteration): the coefficient can grow and hardly shrink, a trust
+    # region 10-30x PPO's on every member's step. The same default with the rule reading each member's
+    # own step, KL(pi_k_old || pi_k), as PPO's rule reads PPO's; the penalty still pulls
+    # toward the behaviour member, with that coefficient.
+    v["depo-default-klstep"] = ("DEPO", {**default, "kl_adaptation": "own_step"})
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -347,6 +358,10 @@ PHASES = {
             # Added 2026-12-18: depo-all-no-klown-sc (the default with bounded diversity,
             # tau 0.05 and separate clips) led the screening's diversity variants at 300k.
             "depo-all-no-klown-sc",
+            # Added 2026-12-18: the default with the KL coefficient adapted on each
+            # member's own step (see _variants), screened at 1M directly (seed 0 first):
+            # three 300k leaders did not hold at 1M.
+            "depo-default-klstep",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
@@ -812,6 +827,8 @@ def worker(args) -> int:
         for env, variant, seeds, name in jobs(args.phase):
             if args.variants and variant not in args.variants:
                 continue
+            if args.seeds and not set(seeds) <= set(args.seeds):
+                continue
             exp_dir = os.path.join(phase_dir, name)
             if done(args, name) or not claim(phase_dir, name):
                 continue
@@ -868,6 +885,8 @@ def run_workers(args) -> int:
             cmd.append("--rescore-anywhere")
         if args.variants:
             cmd += ["--variants", *args.variants]
+        if args.seeds:
+            cmd += ["--seeds", *map(str, args.seeds)]
         procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT))
         time.sleep(5)  # let the first claim its experiment before the next starts
     return max(p.wait() for p in procs)
@@ -1343,6 +1362,13 @@ def main(argv=None):
         metavar="VARIANT",
         help="run only these of the phase's variants (in the phase's order); default all",
     )
+    p.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        metavar="SEED",
+        help="in a per-seed phase (confirmation): run only these of its seeds; default all",
+    )
     args = p.parse_args(argv)
     if args.rescore is not None and args.rescore < 2:
         p.error(
@@ -1356,6 +1382,16 @@ def main(argv=None):
             f"--variants {unknown} are not in phase {args.phase!r}: it has "
             f"{list(PHASES[args.phase]['variants'])}"
         )
+    if args.seeds:
+        spec = PHASES[args.phase]
+        if not spec.get("per_seed"):
+            p.error(
+                f"--seeds applies to a per-seed phase ({[n for n, x in PHASES.items() if x.get('per_seed')]}); "
+                f"phase {args.phase!r} trains its seeds {list(spec['seeds'])} in one experiment per variant"
+            )
+        bad = sorted(set(args.seeds) - set(spec["seeds"]))
+        if bad:
+            p.error(f"--seeds {bad} are not in phase {args.phase!r}: it has {list(spec['seeds'])}")
     if args.status:
         print(status(args))
         return 0

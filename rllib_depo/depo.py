@@ -50,6 +50,7 @@ from rllib_depo.names import (
     EVALUATION_POLICIES,
     FUSIONS,
     GRAD_CLIP_SCOPES,
+    KL_ADAPTATIONS,
     KL_REFERENCES,
     LEARNER_PRECISIONS,
     OBSERVATION_FILTERS,
@@ -89,6 +90,7 @@ DEFAULT_TRAINING = {
     "bounded_diversity": False,
     "tau": 0.005,
     "kl_reference": "behaviour",
+    "kl_adaptation": "penalty",
     "grad_clip_scope": "member",
     "use_dvn": True,
     "use_delayed_update": True,
@@ -104,6 +106,7 @@ PAPER_TRAINING = {
     "num_policies": 5,
     "tau": 0.005,
     "kl_reference": "behaviour",
+    "kl_adaptation": "penalty",
     "bounded_diversity": False,
     "grad_clip_scope": "member",
     "use_diversity": True,
@@ -417,6 +420,7 @@ class DEPOConfig(PPOConfig):
         bootstrap_mask_prob: Optional[float] = NotProvided,
         use_value_replay: Optional[bool] = NotProvided,
         kl_reference: Optional[str] = NotProvided,
+        kl_adaptation: Optional[str] = NotProvided,
         bounded_diversity: Optional[bool] = NotProvided,
         grad_clip_scope: Optional[str] = NotProvided,
         **kwargs,
@@ -479,6 +483,18 @@ class DEPOConfig(PPOConfig):
                 before this iteration's update (computed once per iteration): a
                 trust region for each member's own step that does not pull members
                 together. Both adapt ``kl_coeff`` per member against ``kl_target``.
+            kl_adaptation: Which KL PPO's adaptive rule (coefficient x1.5 above 2
+                ``kl_target``, x0.5 below half of it) reads for member k.
+                "penalty" (default, the paper's and RLlib's): the KL the penalty
+                measures. "own_step": KL(pi_k_old || pi_k), the size of member k's
+                own step this iteration, as PPO's rule measures it for PPO, where
+                the behaviour policy is the old one. The two differ with
+                ``kl_reference="behaviour"``: there the penalty's KL includes the
+                gap between members, which no step of member k removes, so a
+                coefficient it drives can grow and hardly shrink (the learning
+                study: 1.1-2.6 at 1M steps for DEPOConfig()'s members, where PPO
+                on the same settings sat at 0.05-0.3 at 300k).
+                The penalty still measures ``kl_reference``'s KL.
             bounded_diversity: Measure Eq. 19 on action means clipped to the
                 bounds the env enforces ([-1, 1] under RLlib's
                 ``normalize_actions``, else the action space's bounds), so that
@@ -521,6 +537,7 @@ class DEPOConfig(PPOConfig):
             ("bootstrap_mask_prob", bootstrap_mask_prob),
             ("use_value_replay", use_value_replay),
             ("kl_reference", kl_reference),
+            ("kl_adaptation", kl_adaptation),
             ("bounded_diversity", bounded_diversity),
             ("grad_clip_scope", grad_clip_scope),
         ):
@@ -607,6 +624,12 @@ class DEPOConfig(PPOConfig):
                 f"kl_reference={self.kl_reference!r} is unknown: use 'behaviour' (the paper: "
                 "KL(pi_i || pi_k) to each row's behaviour member) or 'own' (KL(pi_k_old || pi_k), "
                 "each member's trust region to itself before this iteration's update)."
+            )
+        if self.kl_adaptation not in KL_ADAPTATIONS:
+            self._value_error(
+                f"kl_adaptation={self.kl_adaptation!r} is unknown: use 'penalty' (adapt kl_coeff "
+                "on the KL the penalty measures, the paper's) or 'own_step' (on KL(pi_k_old || "
+                "pi_k), each member's own step this iteration)."
             )
         if self.grad_clip_scope not in GRAD_CLIP_SCOPES:
             self._value_error(

@@ -11,8 +11,9 @@ members' episodes (the shared batch, Sec. 3.2), after
   against the delayed-update targets (Eq. 21), or the current members when the
   delayed update is off; with ``bounded_diversity`` on means clipped to the
   executed action bounds;
-- with ``kl_reference="own"``, every member's action distribution on every row
-  before this iteration's update (pi_k_old of the KL trust region);
+- with ``kl_reference="own"`` or ``kl_adaptation="own_step"``, every member's
+  action distribution on every row before this iteration's update (pi_k_old of
+  the KL trust region, or of the step KL that adapts the coefficient);
 - diversity advantages: GAE over ``r_d^(k)`` with member k's DVN values
   (Sec. 3.5), or the discounted diversity return without DVN; standardised per
   member.
@@ -129,6 +130,7 @@ class DEPOAdvantages(ConnectorV2):
         use_value_replay: bool = False,
         bootstrap_mask_prob: float = 0.0,
         kl_reference: str = "behaviour",
+        old_distribution: Optional[bool] = None,
     ):
         super().__init__(input_observation_space, input_action_space)
         self.gamma = gamma
@@ -141,6 +143,10 @@ class DEPOAdvantages(ConnectorV2):
         self.use_value_replay = use_value_replay
         self.bootstrap_mask_prob = bootstrap_mask_prob
         self.kl_reference = kl_reference
+        # pi_k_old on every row: needed by kl_reference="own" (and "own_step" adaptation).
+        self.old_distribution = (
+            kl_reference == "own" if old_distribution is None else old_distribution
+        )
 
     @override(ConnectorV2)
     def __call__(
@@ -227,7 +233,7 @@ class DEPOAdvantages(ConnectorV2):
         out[MEMBER_SPREAD_COLUMN] = objectives.diversity_reward(means, means).transpose(0, 1)
         outside = (means < module.action_low) | (means > module.action_high)
         out[OUT_OF_BOUNDS_COLUMN] = outside.float().mean(dim=-1).transpose(0, 1)
-        if self.kl_reference == "own":
+        if self.old_distribution:
             # pi_k_old on every row, fixed for this iteration's epochs.
             out[OLD_MEANS] = means.transpose(0, 1).contiguous()
             out[OLD_LOG_STD] = (

@@ -51,6 +51,13 @@ class DEPOLearner(PPOLearner):
                     kl_reference=self.config.kl_reference
                     if self.config.use_kl_loss
                     else "behaviour",
+                    old_distribution=bool(
+                        self.config.use_kl_loss
+                        and (
+                            self.config.kl_reference == "own"
+                            or self.config.kl_adaptation == "own_step"
+                        )
+                    ),
                 )
             )
         # Adapted beta of the "extra_loss"/"adaptive_bisector" fusions, and each

@@ -16,6 +16,9 @@ DIVERSITY_LOSS = "diversity_loss"
 VF_LOSS = "vf_loss"
 DVN_LOSS = "dvn_loss"
 KL = "kl"
+# KL(pi_k_old || pi_k), member k's own step this iteration: logged per member where
+# pi_k_old is computed (kl_reference="own" or kl_adaptation="own_step"), not otherwise.
+STEP_KL = "step_kl"
 MEAN_RATIO = "mean_ratio"
 DIVERSITY_REWARD_MEAN = "diversity_reward_mean"
 OBJECTIVE_SIMILARITY = "objective_similarity"
@@ -93,6 +96,7 @@ DEFAULT_EVALUATION_POLICIES = (MEMBERS, ENSEMBLE_EVAL)
 # ---- setting values ---------------------------------------------------------------
 FUSIONS = ("bisector", "extra_loss", "adaptive_bisector")
 KL_REFERENCES = ("behaviour", "own")
+KL_ADAPTATIONS = ("penalty", "own_step")
 GRAD_CLIP_SCOPES = ("member", "network")
 OBSERVATION_FILTERS = ("NoFilter", "MeanStdFilter")
 LEARNER_PRECISIONS = ("fp32", "bf16")

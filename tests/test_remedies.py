@@ -25,6 +25,7 @@ from rllib_depo.names import (
     OLD_LOG_STD,
     OLD_MEANS,
     OUT_OF_BOUNDS_COLUMN,
+    STEP_KL,
 )
 from rllib_depo.torch.depo_torch_rl_module import action_bounds
 
@@ -165,6 +166,66 @@ def test_kl_gradient_pulls_each_member_toward_its_reference(reference):
     var = np.exp(2 * module.log_std.detach().double().numpy())[:, None, :]
     expected = 0.7 * (mu - ref) / var * valid[None, :, None] / valid.sum()
     np.testing.assert_allclose(g.double().numpy(), expected, rtol=1e-4, atol=1e-9)
+
+
+# ---- kl_adaptation ---------------------------------------------------------------
+
+
+def test_own_step_adaptation_keeps_the_behaviour_penalty_and_measures_the_own_step():
+    """kl_adaptation="own_step" with kl_reference="behaviour": the batch carries
+    pi_k_old, the penalty's KL is still KL(pi_i || pi_k) and the logged step KL is
+    KL(pi_k_old || pi_k), both against numpy."""
+    _, learner, _, episodes = build(kl_reference="behaviour", kl_adaptation="own_step")
+    batch = connector_batch(learner, episodes)
+    module = module_of(learner)
+    obs = batch[Columns.OBS].double().numpy()
+    old_mu, old_ls = all_means(module, obs), module.log_std.detach().double().numpy()
+    np.testing.assert_allclose(
+        batch[OLD_MEANS].numpy().transpose(1, 0, 2), old_mu, rtol=1e-5, atol=1e-5
+    )
+    assert np.abs(loss_stats(learner, batch)[STEP_KL]).max() < 1e-6  # no step yet
+    perturb_actor(module)
+    new_mu, new_ls = all_means(module, obs), module.log_std.detach().double().numpy()
+    valid = batch[Columns.LOSS_MASK].numpy().astype(bool)
+    step_ref = numpy_kl(old_mu, old_ls[:, None], new_mu, new_ls[:, None])[:, valid].mean(1)
+    dist = batch[Columns.ACTION_DIST_INPUTS].double().numpy()
+    behaviour_ref = numpy_kl(dist[None, :, :3], dist[None, :, 3:], new_mu, new_ls[:, None])
+    stats = loss_stats(learner, batch)
+    np.testing.assert_allclose(stats[KL], behaviour_ref[:, valid].mean(1), rtol=1e-4)
+    np.testing.assert_allclose(stats[STEP_KL], step_ref, rtol=1e-4)
+
+
+@pytest.mark.parametrize("adaptation", ["penalty", "own_step"])
+def test_kl_coefficient_follows_ppos_rule_on_the_chosen_kl(adaptation):
+    """After one update each member's coefficient is kl_coeff x (1.5 if its KL > 2
+    kl_target, 0.5 if < kl_target / 2, else 1), PPO's rule worked by hand on the
+    logged KL that ``kl_adaptation`` names. Freshly initialised members are far apart
+    and one small epoch barely moves them, so the penalty's KL (to the behaviour
+    member) is above 2 kl_target and the own step below kl_target / 2: reading the
+    wrong KL gives the other factor."""
+    target, c0 = 0.02, 0.5
+    _, learner, _, episodes = build(
+        kl_reference="behaviour", kl_adaptation=adaptation, kl_target=target, kl_coeff=c0
+    )
+    logged = learner.update(episodes=copy.deepcopy(episodes), num_epochs=1, minibatch_size=300)[
+        DEFAULT_MODULE_ID
+    ]
+
+    def per_member(name):
+        return np.array([float(logged[f"member_{k}/{name}"].peek()) for k in range(K)])
+
+    penalty_kl = per_member(KL)
+    assert (penalty_kl > 2 * target).all()
+    if adaptation == "own_step":
+        signal = per_member(STEP_KL)
+        assert (signal < target / 2).all()
+    else:
+        signal = penalty_kl
+        assert f"member_0/{STEP_KL}" not in logged  # pi_k_old is not computed
+    expected = c0 * np.where(signal > 2 * target, 1.5, np.where(signal < target / 2, 0.5, 1.0))
+    coeffs = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].detach().numpy()
+    np.testing.assert_allclose(coeffs, expected, rtol=1e-6)
+    np.testing.assert_allclose(per_member("kl_coeff"), expected, rtol=1e-6)
 
 
 # ---- bounded_diversity ----------------------------------------------------------
@@ -412,6 +473,7 @@ def test_evaluation_runners_get_the_training_filter_statistics(
     "setting, match",
     [
         ({"kl_reference": "behavior"}, "kl_reference='behavior' is unknown"),
+        ({"kl_adaptation": "step"}, "kl_adaptation='step' is unknown"),
         ({"grad_clip_scope": "actor"}, "grad_clip_scope='actor' is unknown"),
         ({"bounded_diversity": "yes"}, "bounded_diversity='yes' must be True or False"),
     ],

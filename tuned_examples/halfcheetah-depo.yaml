@@ -29,6 +29,7 @@ halfcheetah-depo:
     bounded_diversity: false
     tau: 0.005
     kl_reference: behaviour
+    kl_adaptation: penalty
     grad_clip_scope: member
     use_dvn: true
     use_delayed_update: true

@@ -34,6 +34,7 @@ humanoid-depo-paper:
     use_delayed_update: true
     use_two_side_clip: true
     kl_reference: behaviour
+    kl_adaptation: penalty
     bounded_diversity: false
     grad_clip_scope: member
     critic_on_shared_batch: false

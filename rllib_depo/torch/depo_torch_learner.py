@@ -63,6 +63,7 @@ from rllib_depo.names import (
     OLD_MEANS,
     OUT_OF_BOUNDS_COLUMN,
     SKIPPED_UPDATES,
+    STEP_KL,
     TASK_LOSS,
     VF_LOSS,
     member_key,
@@ -278,16 +279,26 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         # (B,) A_{pi_i} shared by all members, or (B, K) with value replay.
         advantages = advantages[None] if advantages.dim() == 1 else advantages.transpose(0, 1)
         task_surrogate = masked_mean(surrogate(ratio, advantages, config.clip_param))
+        step_kl = None
         if OLD_MEANS in batch:
-            # kl_reference="own": KL(pi_k_old || pi_k), member k's trust region to itself.
-            ref_mean = batch[OLD_MEANS].float().transpose(0, 1)  # (K, B, A)
-            ref_log_std = batch[OLD_LOG_STD].float().transpose(0, 1)
+            # KL(pi_k_old || pi_k): member k's own step this iteration.
+            step_kl = masked_mean(
+                objectives.gaussian_kl(
+                    batch[OLD_MEANS].float().transpose(0, 1),  # (K, B, A)
+                    batch[OLD_LOG_STD].float().transpose(0, 1),
+                    means,
+                    log_std,
+                )
+            )
+        if config.kl_reference == "own" and step_kl is not None:
+            # kl_reference="own": the penalty is member k's trust region to itself.
+            kl = step_kl
         else:
             # The paper's KL(pi_i || pi_k) to each row's behaviour member (Eqs. 12-14).
             ref_mean, ref_log_std = (
                 x[None] for x in batch[Columns.ACTION_DIST_INPUTS].float().chunk(2, dim=-1)
             )
-        kl = masked_mean(objectives.gaussian_kl(ref_mean, ref_log_std, means, log_std))
+            kl = masked_mean(objectives.gaussian_kl(ref_mean, ref_log_std, means, log_std))
         entropy = objectives.gaussian_entropy(fwd_out[LOG_STD].float())
         entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
         task_loss = -task_surrogate
@@ -333,6 +344,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             VF_LOSS: vf_loss,
             DVN_LOSS: dvn_loss,
             KL: kl,
+            **({STEP_KL: step_kl.detach()} if step_kl is not None else {}),
             MEAN_RATIO: masked_mean(ratio),
             DIVERSITY_REWARD_MEAN: div_reward_mean,
             MEMBER_SPREAD: masked_mean(batch[MEMBER_SPREAD_COLUMN].float().transpose(0, 1)),
@@ -602,7 +614,11 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             stacked = torch.stack([iteration.sums[n] for n in names]) / iteration.minibatches
             values = dict(zip(names, self._average_across_learners(stacked).cpu().numpy()))
             if config.use_kl_loss:
-                self._update_module_kl_coeff(module_id=module_id, config=config, kl_loss=values[KL])
+                # PPO's rule reads the penalty's KL, or ("own_step") member k's own step.
+                signal = STEP_KL if config.kl_adaptation == "own_step" else KL
+                self._update_module_kl_coeff(
+                    module_id=module_id, config=config, kl_loss=values[signal]
+                )
             # Delayed-update targets, Eq. 21, once per iteration.
             if config.use_diversity and config.use_delayed_update:
                 objectives.polyak_update(
@@ -618,7 +634,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 else {DVN_LOSS}
             )
             logged = {}
-            for name in LEARNER_METRICS:
+            for name in (*LEARNER_METRICS, STEP_KL):
                 if name in unmeasured or name not in values:
                     continue
                 for k, v in enumerate(values[name]):
