@@ -234,9 +234,9 @@ def _variants():
     # PPO's sat at 0.05-0.3 at 300k (ppo-noclip's logs). PPO's rule halves the
     # coefficient only where the KL is below kl_target / 2, and the KL to the behaviour
     # member keeps the gap between members that no step of member k removes (it reads
-    # 0.01-0.017 per iteration): the coefficient can grow and hardly shrink, a trust
-    # region 10-30x PPO's on every member's step. The same default with the rule reading each member's
-    # own step, KL(pi_k_old || pi_k), as PPO's rule reads PPO's; the penalty still pulls
+    # 0.009-0.019 per member and iteration): the coefficient can grow and hardly
+    # shrink, 4-50x PPO's. The same default with the rule reading each member's own
+    # step, KL(pi_k_old || pi_k), as PPO's rule reads PPO's; the penalty still pulls
     # toward the behaviour member, with that coefficient.
     v["depo-default-klstep"] = ("DEPO", {**default, "kl_adaptation": "own_step"})
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
