@@ -165,7 +165,8 @@ SHARED_CRITIC = {"critic_on_shared_batch": True}
 
 def _default_mechanisms():
     """DEPOConfig()'s own settings (those PPO does not have), and a check that the
-    study's shared settings are DEPOConfig()'s: the confirmation's "depo" is the default."""
+    study's shared settings are DEPOConfig()'s (DEPOConfig() is depo-default-klstep;
+    "depo" is the default before round 7, see _variants)."""
     from rllib_depo.baselines import depo_own_settings
     from rllib_depo.depo import DEFAULT_MODEL, DEFAULT_OBSERVATION_FILTER, DEFAULT_TRAINING
 
@@ -215,7 +216,12 @@ def _variants():
         {**OBS, "use_diversity": False, **SHARED_CRITIC, "use_two_side_clip": False},
     )
     # Confirmation: DEPO's defaults (DEPOConfig(), chosen from the screening) and the paper.
-    default = {**PAPER, **DEFAULT_MECHANISMS}
+    # "depo" is the default of 2026-12-16 to 2026-12-18 (the confirmation's rows of that
+    # name were trained with it): DEPOConfig() then, with the KL coefficient adapted on
+    # the penalty's KL. Round 7 made "own_step" the default: DEPOConfig() is now
+    # depo-default-klstep (checked below), and the variants derived from "default"
+    # keep the settings they were run with.
+    default = {**PAPER, **DEFAULT_MECHANISMS, "kl_adaptation": "penalty"}
     v["depo"] = ("DEPO", dict(default))
     # Round 3 (after the confirmation's seeds 0-1: the default's members stay ~0.003
     # apart, so Eq. 6 is one more member; IPPO's are ~3000x further and the average
@@ -239,6 +245,9 @@ def _variants():
     # step, KL(pi_k_old || pi_k), as PPO's rule reads PPO's; the penalty still pulls
     # toward the behaviour member, with that coefficient.
     v["depo-default-klstep"] = ("DEPO", {**default, "kl_adaptation": "own_step"})
+    assert v["depo-default-klstep"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
+        "depo-default-klstep is no longer DEPOConfig()'s mechanisms"
+    )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))

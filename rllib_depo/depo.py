@@ -90,7 +90,7 @@ DEFAULT_TRAINING = {
     "bounded_diversity": False,
     "tau": 0.005,
     "kl_reference": "behaviour",
-    "kl_adaptation": "penalty",
+    "kl_adaptation": "own_step",  # the study's round 7 (docs/learning.md)
     "grad_clip_scope": "member",
     "use_dvn": True,
     "use_delayed_update": True,
@@ -146,8 +146,9 @@ class DEPOConfig(PPOConfig):
     Defaults are the learning study's (``DEFAULT_TRAINING``, docs/design.md §2): K=5,
     the PPO paper's MuJoCo settings (batch 2000, minibatch 64, 10 epochs, lr 3e-4,
     gamma 0.99, lambda 0.95, clip 0.2, 64x64 tanh networks) with RLlib's adaptive KL
-    penalty (0.2, target 0.01), grad clip 10, tau 0.005, observation filter on, every
-    critic on the shared batch, diversity regularisation off. ``DEPOConfig.paper()``
+    penalty (0.2, target 0.01; adapted per member on its own step), grad clip 10, tau
+    0.005, observation filter on, every critic on the shared batch, diversity
+    regularisation off. ``DEPOConfig.paper()``
     gives the paper's (Tables 6 and 7, Hopper column; 256x256 ReLU; its mechanisms).
 
     Example:
@@ -485,10 +486,10 @@ class DEPOConfig(PPOConfig):
                 together. Both adapt ``kl_coeff`` per member against ``kl_target``.
             kl_adaptation: Which KL PPO's adaptive rule (coefficient x1.5 above 2
                 ``kl_target``, x0.5 below half of it) reads for member k.
-                "penalty" (default, the paper's and RLlib's): the KL the penalty
-                measures. "own_step": KL(pi_k_old || pi_k), the size of member k's
+                "own_step" (default): KL(pi_k_old || pi_k), the size of member k's
                 own step this iteration, as PPO's rule measures it for PPO, where
-                the behaviour policy is the old one. The two differ with
+                the behaviour policy is the old one. "penalty" (the paper's and
+                RLlib's): the KL the penalty measures. The two differ with
                 ``kl_reference="behaviour"``: there the penalty's KL includes the
                 gap between members, which no step of member k removes, so a
                 coefficient it drives can grow and hardly shrink (the learning
@@ -507,7 +508,8 @@ class DEPOConfig(PPOConfig):
                 critic and DVN are each clipped to ``grad_clip`` on their own.
             **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
                 (``DEFAULT_TRAINING``) differ from PPO's: ``kl_coeff`` 0.2
-                (adapted per member against ``kl_target`` 0.01), ``grad_clip`` 10
+                (adapted per member against ``kl_target`` 0.01, on its own step:
+                ``kl_adaptation``), ``grad_clip`` 10
                 (applied per member), ``lr`` 3e-4, ``lambda_`` 0.95,
                 ``train_batch_size`` 2000, ``minibatch_size`` 64, ``num_epochs``
                 10, ``vf_clip_param`` inf. ``entropy_coeff`` (0) adds an entropy bonus to

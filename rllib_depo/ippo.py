@@ -23,6 +23,9 @@ class IPPOConfig(DEPOConfig):
         self.use_two_side_clip = False
         # Independent members: critic k learns from the rows member k collected.
         self.critic_on_shared_batch = False
+        # On its own rows a member's KL to the behaviour policy is its own step, so
+        # "own_step" would read the same KL after an extra pass over the batch.
+        self.kl_adaptation = "penalty"
 
     @override(DEPOConfig)
     def validate(self) -> None:

@@ -29,7 +29,7 @@ hopper-depo:
     bounded_diversity: false
     tau: 0.005
     kl_reference: behaviour
-    kl_adaptation: penalty
+    kl_adaptation: own_step
     grad_clip_scope: member
     use_dvn: true
     use_delayed_update: true
