@@ -205,6 +205,14 @@ def _variants():
     # it lacks. So it is DEPOConfig()'s default with the diversity regularisation back
     # on (bounded, tau 0.05) and separate clips: can diversity join the default?
     v["depo-all-no-klown-sc"] = ("DEPO", {**no_klown, **SHARED_CRITIC})
+    # Added 2026-12-18 (round 7): the same with the KL coefficient adapted on each
+    # member's own step (kl_adaptation="own_step", see depo-default-klstep): does the
+    # diversity regularisation spread the members further once the coefficient no
+    # longer ratchets up?
+    v["depo-all-no-klown-sc-klstep"] = (
+        "DEPO",
+        {**no_klown, **SHARED_CRITIC, "kl_adaptation": "own_step"},
+    )
     v["depo-obs-nodiv"] = ("DEPO", {**OBS, "use_diversity": False})
     v["depo-obs-nodiv-sc"] = ("DEPO", {**OBS, "use_diversity": False, **SHARED_CRITIC})
     v["depo-obs-bounded-sc"] = ("DEPO", {**OBS, **REMEDIES["bounded"], **SHARED_CRITIC})
@@ -362,6 +370,9 @@ PHASES = {
             # member's own step (see _variants), screened at 1M directly (seed 0 first):
             # three 300k leaders did not hold at 1M.
             "depo-default-klstep",
+            # Added 2026-12-18: depo-all-no-klown-sc with "own_step" adaptation, one
+            # seed at 1M (the screening at 1M that round 6 recommended).
+            "depo-all-no-klown-sc-klstep",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
