@@ -198,6 +198,18 @@ class DEPOConfig(PPOConfig):
         self.env_runner_cls = DEPOEnvRunner
 
     @classmethod
+    @override(PPOConfig)
+    def from_state(cls, state: Dict[str, Any]) -> Any:
+        """The config a checkpoint saved (``Algorithm.from_checkpoint``). A state from
+        before ``kl_adaptation`` existed adapted each KL coefficient on the penalty's
+        KL: it comes back with ``kl_adaptation="penalty"``, not today's default, so
+        that such a checkpoint resumes the run it was saved from."""
+        config = super().from_state(state)
+        if isinstance(config, DEPOConfig) and "kl_adaptation" not in state:
+            config.kl_adaptation = "penalty"
+        return config
+
+    @classmethod
     def paper(cls) -> "DEPOConfig":
         """The paper's DEPO: Tables 6 and 7 (Hopper column where they differ per env),
         256x256 ReLU networks, no observation filter, and its mechanisms (KL to the

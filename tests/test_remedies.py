@@ -228,6 +228,20 @@ def test_kl_coefficient_follows_ppos_rule_on_the_chosen_kl(adaptation):
     np.testing.assert_allclose(per_member("kl_coeff"), expected, rtol=1e-6)
 
 
+@pytest.mark.parametrize("config_cls", [DEPOConfig, IPPOConfig])
+def test_a_config_saved_before_kl_adaptation_comes_back_with_the_rule_it_trained_with(
+    config_cls,
+):
+    """Checkpoints hold the config's state (AlgorithmConfig.get_state); one written
+    before the setting existed has no kl_adaptation and was trained with "penalty"."""
+    state = config_cls().environment(ENV).training(kl_adaptation="own_step").get_state()
+    assert config_cls.from_state(dict(state)).kl_adaptation == "own_step"
+    old = {k: v for k, v in state.items() if k != "kl_adaptation"}
+    restored = config_cls.from_state(old)
+    assert type(restored) is config_cls and restored.kl_adaptation == "penalty"
+    assert DEPOConfig().kl_adaptation == "own_step"  # a new config gets the default
+
+
 # ---- bounded_diversity ----------------------------------------------------------
 
 
