@@ -1071,13 +1071,27 @@ def archive_unfinished(args) -> int:
 
 def restore_unfinished(phase_dir: str, phase: str, name: str) -> bool:
     """Unpacks an earlier session's archive of experiment ``name`` unless the storage
-    has the experiment already; True if it did."""
+    has the experiment already; True if it did.
+
+    An archive from before ``kl_adaptation`` existed (its trials' params.json lack the
+    key) is not resumed: Tune resumes a trial from the config it stored, and without
+    the key DEPOConfig() would give the trial today's default ("own_step") in place of
+    the "penalty" rule it was trained with. Such an experiment starts afresh."""
     import tarfile
 
     path = _archive(phase, name)
     if os.path.exists(os.path.join(phase_dir, name)) or not os.path.exists(path):
         return False
     with tarfile.open(path) as tar:
+        params = [m for m in tar.getmembers() if m.name.endswith("/params.json")]
+        stale = [m.name for m in params if "kl_adaptation" not in json.load(tar.extractfile(m))]
+        if stale:
+            print(
+                f"{name}: the archive {path} predates kl_adaptation ({stale[0]} lacks it); "
+                "resuming would change its KL rule mid-run, so it starts afresh",
+                flush=True,
+            )
+            return False
         tar.extractall(phase_dir, filter="data")
     return True
 
