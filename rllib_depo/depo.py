@@ -148,8 +148,8 @@ class DEPOConfig(PPOConfig):
     gamma 0.99, lambda 0.95, clip 0.2, 64x64 tanh networks) with RLlib's adaptive KL
     penalty (0.2, target 0.01; adapted per member on its own step), grad clip 10, tau
     0.005, observation filter on, every critic on the shared batch, diversity
-    regularisation off. ``DEPOConfig.paper()``
-    gives the paper's (Tables 6 and 7, Hopper column; 256x256 ReLU; its mechanisms).
+    regularisation off. ``DEPOConfig.paper()`` gives the paper's (Tables 6 and 7,
+    Hopper column; 256x256 ReLU; its mechanisms).
 
     Example:
         >>> from rllib_depo import DEPOConfig

@@ -129,8 +129,7 @@ class DEPOAdvantages(ConnectorV2):
         use_data_sharing: bool = True,
         use_value_replay: bool = False,
         bootstrap_mask_prob: float = 0.0,
-        kl_reference: str = "behaviour",
-        old_distribution: Optional[bool] = None,
+        old_distribution: bool = False,
     ):
         super().__init__(input_observation_space, input_action_space)
         self.gamma = gamma
@@ -142,11 +141,8 @@ class DEPOAdvantages(ConnectorV2):
         self.use_data_sharing = use_data_sharing
         self.use_value_replay = use_value_replay
         self.bootstrap_mask_prob = bootstrap_mask_prob
-        self.kl_reference = kl_reference
-        # pi_k_old on every row: needed by kl_reference="own" (and "own_step" adaptation).
-        self.old_distribution = (
-            kl_reference == "own" if old_distribution is None else old_distribution
-        )
+        # pi_k_old on every row: for kl_reference="own" or kl_adaptation="own_step".
+        self.old_distribution = old_distribution
 
     @override(ConnectorV2)
     def __call__(

@@ -48,9 +48,6 @@ class DEPOLearner(PPOLearner):
                     bootstrap_mask_prob=(
                         self.config.bootstrap_mask_prob if self.config.use_bootstrap_masks else 0.0
                     ),
-                    kl_reference=self.config.kl_reference
-                    if self.config.use_kl_loss
-                    else "behaviour",
                     old_distribution=bool(
                         self.config.use_kl_loss
                         and (
