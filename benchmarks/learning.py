@@ -256,6 +256,19 @@ def _variants():
     assert v["depo-default-klstep"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
         "depo-default-klstep is no longer DEPOConfig()'s mechanisms"
     )
+    # Round 9 (added 2026-12-18): kl_target 0.1 learned fastest at 300k (round 3) and
+    # swung late at 1M; the default with kl_target falling linearly from 0.1 to 0.01
+    # over the first half of the confirmation's budget (kl_target_schedule), so that
+    # its own-step adaptation holds each member's step at the default's 0.01 for the
+    # second half. PPO has no kl_target schedule (RLlib's is a constant): the control is
+    # PPO as the confirmation runs it.
+    v["depo-default-klstep-kltsched"] = (
+        "DEPO",
+        {
+            **v["depo-default-klstep"][1],
+            "kl_target_schedule": [[0, 0.1], [CONFIRMATION_STEPS // 2, BASE["kl_target"]]],
+        },
+    )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -382,6 +395,9 @@ PHASES = {
             # Added 2026-12-18: depo-all-no-klown-sc with "own_step" adaptation, one
             # seed at 1M (the screening at 1M that round 6 recommended).
             "depo-all-no-klown-sc-klstep",
+            # Added 2026-12-18 (round 9): the default with kl_target scheduled from 0.1
+            # to 0.01 over the first 500k steps (see _variants).
+            "depo-default-klstep-kltsched",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,

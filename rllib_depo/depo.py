@@ -19,7 +19,7 @@ One training iteration:
 """
 
 import logging
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 from ray.rllib.algorithms.algorithm import Algorithm
@@ -36,6 +36,7 @@ from ray.rllib.utils.metrics import (
     ENV_RUNNER_RESULTS,
     EVALUATION_RESULTS,
 )
+from ray.rllib.utils.schedules.scheduler import Scheduler
 from typing_extensions import Self
 
 from rllib_depo.callbacks import log_member_episode_return, log_member_steps, unwrap_module
@@ -179,6 +180,9 @@ class DEPOConfig(PPOConfig):
         self.use_value_replay = False
         # Learner arithmetic (`.learners(learner_precision=...)`).
         self.learner_precision = "fp32"
+        # A piecewise-linear schedule of kl_target ([[env steps, target], ...]), None
+        # for the constant kl_target (PPO's).
+        self.kl_target_schedule = None
         # What an evaluation scores (`.evaluation(evaluation_policies=...)`).
         self.evaluation_policies = DEFAULT_EVALUATION_POLICIES
         for name, value in DEFAULT_TRAINING.items():
@@ -434,6 +438,7 @@ class DEPOConfig(PPOConfig):
         use_value_replay: Optional[bool] = NotProvided,
         kl_reference: Optional[str] = NotProvided,
         kl_adaptation: Optional[str] = NotProvided,
+        kl_target_schedule: Optional[List[List[float]]] = NotProvided,
         bounded_diversity: Optional[bool] = NotProvided,
         grad_clip_scope: Optional[str] = NotProvided,
         **kwargs,
@@ -508,6 +513,15 @@ class DEPOConfig(PPOConfig):
                 study: 1.1-2.6 at 1M steps for DEPOConfig()'s members, where PPO
                 on the same settings sat at 0.05-0.3 at 300k).
                 The penalty still measures ``kl_reference``'s KL.
+            kl_target_schedule: ``kl_target`` as a function of the env steps
+                sampled so far, in RLlib's schedule format (as ``lr`` takes it):
+                ``[[0, 0.1], [500_000, 0.01]]`` moves the target linearly from 0.1
+                to 0.01 over the first 500k steps and holds the last value after.
+                PPO's rule reads it once per iteration at the lifetime env steps
+                sampled (``num_env_steps_sampled_lifetime``), the step count RLlib's
+                ``lr`` schedules read. None (default, the paper's and RLlib's):
+                the constant ``kl_target``. When set it replaces ``kl_target``
+                (which ``ppo_config_like`` still copies: PPO's target is a constant).
             bounded_diversity: Measure Eq. 19 on action means clipped to the
                 bounds the env enforces ([-1, 1] under RLlib's
                 ``normalize_actions``, else the action space's bounds), so that
@@ -552,6 +566,7 @@ class DEPOConfig(PPOConfig):
             ("use_value_replay", use_value_replay),
             ("kl_reference", kl_reference),
             ("kl_adaptation", kl_adaptation),
+            ("kl_target_schedule", kl_target_schedule),
             ("bounded_diversity", bounded_diversity),
             ("grad_clip_scope", grad_clip_scope),
         ):
@@ -572,6 +587,64 @@ class DEPOConfig(PPOConfig):
             "fcnet_hiddens": list(DEFAULT_HIDDENS),
             "fcnet_activation": DEFAULT_ACTIVATION,
         }
+
+    def _validate_kl_target(self) -> None:
+        """``kl_target`` a positive number; ``kl_target_schedule`` None or RLlib's
+        ``[[0, target], [env steps, target], ...]`` with positive targets and env
+        steps that do not decrease, used where the KL penalty is on."""
+        number = (int, float, np.integer, np.floating)
+        target = self.kl_target
+        if isinstance(target, bool) or not isinstance(target, number) or not target > 0:
+            hint = (
+                f" For a schedule use `.training(kl_target_schedule={list(target)!r})`."
+                if isinstance(target, (list, tuple))
+                else ""
+            )
+            self._value_error(
+                f"kl_target={target!r} must be a number > 0: PPO's rule doubles or halves the "
+                f"KL coefficient against it.{hint}"
+            )
+        schedule = self.kl_target_schedule
+        if schedule is None:
+            return
+        example = "`.training(kl_target_schedule=[[0, 0.1], [500_000, 0.01]])`"
+        if not isinstance(schedule, (list, tuple)):
+            self._value_error(
+                f"kl_target_schedule={schedule!r} is not a schedule: give a list of [env steps, "
+                f"target] pairs, e.g. {example}, or None for the constant kl_target."
+            )
+        try:
+            Scheduler.validate(
+                fixed_value_or_schedule=schedule,
+                setting_name="kl_target_schedule",
+                description="KL target",
+            )
+        except (ValueError, TypeError, IndexError) as e:
+            self._value_error(f"kl_target_schedule={schedule!r}: {e} E.g. {example}.")
+        steps = [pair[0] for pair in schedule]
+        bad = [
+            pair
+            for pair in schedule
+            if any(isinstance(x, bool) or not isinstance(x, number) for x in pair)
+            or not pair[1] > 0
+        ]
+        if bad or any(b < a for a, b in zip(steps, steps[1:])):
+            self._value_error(
+                f"kl_target_schedule={schedule!r}: "
+                + (
+                    f"{bad[0]!r} is not [env steps, target > 0]"
+                    if bad
+                    else f"its env steps {steps} decrease"
+                )
+                + f"; each pair is [env steps, target] with targets > 0 and env steps in "
+                f"non-decreasing order, e.g. {example}."
+            )
+        if not self.use_kl_loss:
+            self._value_error(
+                f"kl_target_schedule={schedule!r} has no effect with use_kl_loss=False: the "
+                "target only adapts the KL penalty's coefficient. Set use_kl_loss=True or "
+                "kl_target_schedule=None."
+            )
 
     @override(PPOConfig)
     def validate(self) -> None:
@@ -645,6 +718,7 @@ class DEPOConfig(PPOConfig):
                 "on the KL the penalty measures, the paper's) or 'own_step' (on KL(pi_k_old || "
                 "pi_k), each member's own step this iteration)."
             )
+        self._validate_kl_target()
         if self.grad_clip_scope not in GRAD_CLIP_SCOPES:
             self._value_error(
                 f"grad_clip_scope={self.grad_clip_scope!r} is unknown: use 'member' (one clip over "

@@ -9,12 +9,26 @@ from ray.rllib.connectors.learner import GeneralAdvantageEstimation
 from ray.rllib.core.learner.learner import Learner
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.lambda_defaultdict import LambdaDefaultDict
+from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
 from ray.rllib.utils.numpy import convert_to_numpy
+from ray.rllib.utils.schedules.piecewise_schedule import PiecewiseSchedule
 from ray.rllib.utils.typing import ModuleID, StateDict
 
 from rllib_depo.depo_advantages import DEPOAdvantages
 from rllib_depo.env_runner import get_rng_state, set_rng_state
 from rllib_depo.names import FUSION_STATE_KEY, KL_COEFFS_STATE_KEY, RNG_STATE_KEY
+
+
+def kl_target_now(config, timesteps: Dict[str, Any]) -> float:
+    """The ``kl_target`` PPO's rule adapts against this iteration: the constant
+    ``kl_target``, or ``kl_target_schedule`` (RLlib's piecewise-linear schedule, the
+    last value held after its end) at the lifetime env steps sampled, the count RLlib's
+    ``lr`` schedules read (`Learner.before_gradient_based_update`)."""
+    schedule = config.kl_target_schedule
+    if schedule is None:
+        return float(config.kl_target)
+    t = timesteps.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, 0)
+    return float(PiecewiseSchedule(schedule, outside_value=schedule[-1][-1]).value(t))
 
 
 class DEPOLearner(PPOLearner):

@@ -23,6 +23,9 @@ MEAN_RATIO = "mean_ratio"
 DIVERSITY_REWARD_MEAN = "diversity_reward_mean"
 OBJECTIVE_SIMILARITY = "objective_similarity"
 KL_COEFF = "kl_coeff"
+# The KL target PPO's rule adapted every member's kl_coeff against this iteration:
+# logged (once, no member prefix) where ``kl_target_schedule`` is set.
+KL_TARGET = "kl_target"
 # Diagnostics, measured once per iteration before the update on every row:
 # (1/K) sum_i ||mu_k(s) - mu_i(s)||^2 against the *current* members (how far apart
 # the ensemble is, unlike the diversity reward, which is against delayed targets),

@@ -14,11 +14,14 @@ from conftest import numpy_member_forward, small_depo_config
 from ray.rllib.core import COMPONENT_ENV_TO_MODULE_CONNECTOR, DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
 
 from rllib_depo import DEPOConfig, IPPOConfig, ppo_config_like
+from rllib_depo.depo_learner import kl_target_now
 from rllib_depo.names import (
     DIV_REWARDS,
     KL,
+    KL_TARGET,
     MEANS_OUT_OF_BOUNDS,
     MEMBER_SPREAD,
     MEMBER_SPREAD_COLUMN,
@@ -226,6 +229,91 @@ def test_kl_coefficient_follows_ppos_rule_on_the_chosen_kl(adaptation):
     coeffs = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].detach().numpy()
     np.testing.assert_allclose(coeffs, expected, rtol=1e-6)
     np.testing.assert_allclose(per_member("kl_coeff"), expected, rtol=1e-6)
+
+
+# ---- kl_target_schedule ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "steps, expected",
+    # RLlib's piecewise-linear schedule worked by hand: 0.1 + (t / 500k) (0.01 - 0.1),
+    # the last value held after 500k.
+    [(0, 0.1), (100_000, 0.082), (250_000, 0.055), (500_000, 0.01), (2_000_000, 0.01)],
+)
+def test_kl_target_now_interpolates_the_schedule(steps, expected):
+    config = DEPOConfig().training(kl_target_schedule=[[0, 0.1], [500_000, 0.01]])
+    timesteps = {NUM_ENV_STEPS_SAMPLED_LIFETIME: steps}
+    assert kl_target_now(config, timesteps) == pytest.approx(expected, rel=1e-9)
+    assert kl_target_now(DEPOConfig().training(kl_target=0.03), timesteps) == 0.03
+
+
+@pytest.mark.parametrize("steps, factor", [(0, 0.5), (300, 1.5)])
+def test_kl_coefficient_adapts_against_the_scheduled_target(steps, factor):
+    """PPO's rule reads the target at the iteration's lifetime env steps: at 0 steps
+    the schedule's 0.02, where one small epoch's own step is below 0.02 / 2 (x0.5);
+    at 300 steps 1e-7, where the same step is above 2e-7 (x1.5). The constant
+    kl_target (0.02 too) would halve the coefficient at both."""
+    c0 = 0.5
+    _, learner, _, episodes = build(
+        kl_reference="behaviour",
+        kl_adaptation="own_step",
+        kl_target=0.02,
+        kl_coeff=c0,
+        kl_target_schedule=[[0, 0.02], [300, 1e-7]],
+    )
+    logged = learner.update(
+        episodes=copy.deepcopy(episodes),
+        timesteps={NUM_ENV_STEPS_SAMPLED_LIFETIME: steps},
+        num_epochs=1,
+        minibatch_size=300,
+    )[DEFAULT_MODULE_ID]
+    step_kl = np.array([float(logged[f"member_{k}/{STEP_KL}"].peek()) for k in range(K)])
+    target = 0.02 if steps == 0 else 1e-7
+    assert float(logged[KL_TARGET].peek()) == pytest.approx(target, rel=1e-6)
+    assert (step_kl < 0.01).all() and (step_kl > 2e-7).all()
+    coeffs = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].detach().numpy()
+    np.testing.assert_allclose(coeffs, np.full(K, c0 * factor), rtol=1e-6)
+
+
+def test_kl_target_is_not_logged_without_a_schedule():
+    _, learner, _, episodes = build(kl_adaptation="own_step")
+    logged = learner.update(episodes=copy.deepcopy(episodes), num_epochs=1, minibatch_size=300)[
+        DEFAULT_MODULE_ID
+    ]
+    assert KL_TARGET not in logged
+
+
+@pytest.mark.parametrize(
+    "setting, match",
+    [
+        ({"kl_target": [[0, 0.1], [10, 0.01]]}, r"must be a number > 0.*kl_target_schedule="),
+        ({"kl_target": 0.0}, "kl_target=0.0 must be a number > 0"),
+        ({"kl_target_schedule": 0.1}, "kl_target_schedule=0.1 is not a schedule"),
+        ({"kl_target_schedule": [[0, 0.1]]}, "Must be a list of 2 or more"),
+        ({"kl_target_schedule": [[10, 0.1], [20, 0.01]]}, "the first timestep must be 0"),
+        ({"kl_target_schedule": [[0, 0.1], [20, -0.01]]}, r"\[20, -0.01\] is not \[env steps"),
+        ({"kl_target_schedule": [[0, 0.1], [20, 0.05], [10, 0.01]]}, "env steps .* decrease"),
+        (
+            {"kl_target_schedule": [[0, 0.1], [20, 0.01]], "use_kl_loss": False},
+            "has no effect with use_kl_loss=False",
+        ),
+    ],
+)
+def test_bad_kl_targets_are_refused_with_the_fix(setting, match):
+    with pytest.raises(ValueError, match=match):
+        DEPOConfig().environment(ENV).training(**setting).validate()
+
+
+def test_a_kl_target_schedule_survives_the_config_round_trips():
+    """Tune and checkpoints carry the config as a dict or as its state; PPO gets the
+    constant kl_target (its rule has no schedule)."""
+    schedule = [[0, 0.1], [500_000, 0.01]]
+    config = DEPOConfig().environment(ENV).training(kl_target_schedule=schedule)
+    assert DEPOConfig.from_dict(config.to_dict()).kl_target_schedule == schedule
+    assert DEPOConfig.from_state(config.get_state()).kl_target_schedule == schedule
+    old = {k: v for k, v in config.get_state().items() if k != "kl_target_schedule"}
+    assert DEPOConfig.from_state(old).kl_target_schedule is None
+    assert ppo_config_like(config).kl_target == config.kl_target == 0.01
 
 
 @pytest.mark.parametrize("config_cls", [DEPOConfig, IPPOConfig])

@@ -36,7 +36,7 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 
 from rllib_depo import objectives
-from rllib_depo.depo_learner import DEPOLearner
+from rllib_depo.depo_learner import DEPOLearner, kl_target_now
 from rllib_depo.names import (
     BETA,
     BOOTSTRAP_MASK,
@@ -50,6 +50,7 @@ from rllib_depo.names import (
     DVN_VALUES,
     KL,
     KL_COEFF,
+    KL_TARGET,
     LEARNER_METRICS,
     LOG_STD,
     MEAN_RATIO,
@@ -587,17 +588,19 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         self._depo_iteration.clear()
 
     @override(PPOTorchLearner)
-    def _update_module_kl_coeff(self, *, module_id: ModuleID, config, kl_loss) -> None:
+    def _update_module_kl_coeff(
+        self, *, module_id: ModuleID, config, kl_loss, kl_target: Optional[float] = None
+    ) -> None:
         """PPO's adaptive KL rule, per member: coefficient k x1.5 where member k's mean
-        KL exceeds 2 ``kl_target``, x0.5 where it is below ``kl_target`` / 2."""
+        KL exceeds 2 ``kl_target``, x0.5 where it is below ``kl_target`` / 2
+        (``kl_target`` this iteration's, `kl_target_now`; the config's if not given)."""
+        target = config.kl_target if kl_target is None else kl_target
         coeffs = self.curr_kl_coeffs_per_module[module_id]
         kl = torch.as_tensor(kl_loss, dtype=coeffs.dtype, device=coeffs.device)
         factor = torch.where(
-            kl > 2.0 * config.kl_target,
+            kl > 2.0 * target,
             torch.full_like(coeffs, 1.5),
-            torch.where(
-                kl < 0.5 * config.kl_target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)
-            ),
+            torch.where(kl < 0.5 * target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)),
         )
         coeffs.data *= factor
 
@@ -613,12 +616,17 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             # Means over minibatches (and learners): metric name -> (K,) numpy.
             stacked = torch.stack([iteration.sums[n] for n in names]) / iteration.minibatches
             values = dict(zip(names, self._average_across_learners(stacked).cpu().numpy()))
+            logged = {}
             if config.use_kl_loss:
-                # PPO's rule reads the penalty's KL, or ("own_step") member k's own step.
+                # PPO's rule reads the penalty's KL, or ("own_step") member k's own step,
+                # against this iteration's kl_target (kl_target_schedule, if set).
                 signal = STEP_KL if config.kl_adaptation == "own_step" else KL
+                kl_target = kl_target_now(config, timesteps)
                 self._update_module_kl_coeff(
-                    module_id=module_id, config=config, kl_loss=values[signal]
+                    module_id=module_id, config=config, kl_loss=values[signal], kl_target=kl_target
                 )
+                if config.kl_target_schedule is not None:
+                    logged[KL_TARGET] = kl_target
             # Delayed-update targets, Eq. 21, once per iteration.
             if config.use_diversity and config.use_delayed_update:
                 objectives.polyak_update(
@@ -633,7 +641,6 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 if config.use_dvn
                 else {DVN_LOSS}
             )
-            logged = {}
             for name in (*LEARNER_METRICS, STEP_KL):
                 if name in unmeasured or name not in values:
                     continue
