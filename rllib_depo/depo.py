@@ -601,8 +601,8 @@ class DEPOConfig(PPOConfig):
                 else ""
             )
             self._value_error(
-                f"kl_target={target!r} must be a number > 0: PPO's rule doubles or halves the "
-                f"KL coefficient against it.{hint}"
+                f"kl_target={target!r} must be a number > 0: PPO's rule multiplies the "
+                f"KL coefficient by 1.5 or 0.5 against it.{hint}"
             )
         schedule = self.kl_target_schedule
         if schedule is None:
