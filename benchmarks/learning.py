@@ -138,6 +138,7 @@ CONFIRMATION_STEPS = 1_000_000  # the confirmation's budget (the issue: >= 1M en
 PAPER = {
     "kl_reference": "behaviour",
     "kl_adaptation": "penalty",
+    "kl_target_schedule": None,
     "bounded_diversity": False,
     "grad_clip_scope": "member",
     "tau": 0.005,
@@ -165,8 +166,9 @@ SHARED_CRITIC = {"critic_on_shared_batch": True}
 
 def _default_mechanisms():
     """DEPOConfig()'s own settings (those PPO does not have), and a check that the
-    study's shared settings are DEPOConfig()'s (DEPOConfig() is depo-default-klstep;
-    "depo" is the default before round 7, see _variants)."""
+    study's shared settings are DEPOConfig()'s (DEPOConfig() is
+    depo-default-klstep-kltsched; "depo" is the default before round 7 and
+    depo-default-klstep the default of rounds 7-8, see _variants)."""
     from rllib_depo.baselines import depo_own_settings
     from rllib_depo.depo import DEFAULT_MODEL, DEFAULT_OBSERVATION_FILTER, DEFAULT_TRAINING
 
@@ -229,7 +231,14 @@ def _variants():
     # the penalty's KL. Round 7 made "own_step" the default: DEPOConfig() is now
     # depo-default-klstep (checked below), and the variants derived from "default"
     # keep the settings they were run with.
-    default = {**PAPER, **DEFAULT_MECHANISMS, "kl_adaptation": "penalty"}
+    # Round 9 made kl_target_schedule the default: DEPOConfig() is now
+    # depo-default-klstep-kltsched (checked below); "default" keeps the constant target.
+    default = {
+        **PAPER,
+        **DEFAULT_MECHANISMS,
+        "kl_adaptation": "penalty",
+        "kl_target_schedule": None,
+    }
     v["depo"] = ("DEPO", dict(default))
     # Round 3 (after the confirmation's seeds 0-1: the default's members stay ~0.003
     # apart, so Eq. 6 is one more member; IPPO's are ~3000x further and the average
@@ -253,9 +262,6 @@ def _variants():
     # step, KL(pi_k_old || pi_k), as PPO's rule reads PPO's; the penalty still pulls
     # toward the behaviour member, with that coefficient.
     v["depo-default-klstep"] = ("DEPO", {**default, "kl_adaptation": "own_step"})
-    assert v["depo-default-klstep"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
-        "depo-default-klstep is no longer DEPOConfig()'s mechanisms"
-    )
     # Round 9 (added 2026-12-18): kl_target 0.1 learned fastest at 300k (round 3) and
     # swung late at 1M; the default with kl_target falling linearly from 0.1 to 0.01
     # over the first half of the confirmation's budget (kl_target_schedule), so that
@@ -268,6 +274,9 @@ def _variants():
             **v["depo-default-klstep"][1],
             "kl_target_schedule": [[0, 0.1], [CONFIRMATION_STEPS // 2, BASE["kl_target"]]],
         },
+    )
+    assert v["depo-default-klstep-kltsched"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
+        "depo-default-klstep-kltsched is no longer DEPOConfig()'s mechanisms"
     )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})

@@ -18,6 +18,7 @@ One training iteration:
 4. Evaluation scores the Eq. 6 ensemble and every member separately.
 """
 
+import copy
 import logging
 from typing import Any, Dict, List, Optional
 
@@ -92,6 +93,9 @@ DEFAULT_TRAINING = {
     "tau": 0.005,
     "kl_reference": "behaviour",
     "kl_adaptation": "own_step",  # the study's round 7 (docs/learning.md)
+    # The study's round 9: kl_target 0.1 falling linearly to 0.01 over the first 500k
+    # env steps, then 0.01 (`kl_target_schedule`; setting kl_target alone clears it).
+    "kl_target_schedule": [[0, 0.1], [500_000, 0.01]],
     "grad_clip_scope": "member",
     "use_dvn": True,
     "use_delayed_update": True,
@@ -108,6 +112,7 @@ PAPER_TRAINING = {
     "tau": 0.005,
     "kl_reference": "behaviour",
     "kl_adaptation": "penalty",
+    "kl_target_schedule": None,
     "bounded_diversity": False,
     "grad_clip_scope": "member",
     "use_diversity": True,
@@ -147,7 +152,8 @@ class DEPOConfig(PPOConfig):
     Defaults are the learning study's (``DEFAULT_TRAINING``, docs/design.md §2): K=5,
     the PPO paper's MuJoCo settings (batch 2000, minibatch 64, 10 epochs, lr 3e-4,
     gamma 0.99, lambda 0.95, clip 0.2, 64x64 tanh networks) with RLlib's adaptive KL
-    penalty (0.2, target 0.01; adapted per member on its own step), grad clip 10, tau
+    penalty (0.2, adapted per member on its own step against a target falling from 0.1
+    to 0.01 over the first 500k env steps), grad clip 10, tau
     0.005, observation filter on, every critic on the shared batch, diversity
     regularisation off. ``DEPOConfig.paper()`` gives the paper's (Tables 6 and 7,
     Hopper column; 256x256 ReLU; its mechanisms).
@@ -180,13 +186,10 @@ class DEPOConfig(PPOConfig):
         self.use_value_replay = False
         # Learner arithmetic (`.learners(learner_precision=...)`).
         self.learner_precision = "fp32"
-        # A piecewise-linear schedule of kl_target ([[env steps, target], ...]), None
-        # for the constant kl_target (PPO's).
-        self.kl_target_schedule = None
         # What an evaluation scores (`.evaluation(evaluation_policies=...)`).
         self.evaluation_policies = DEFAULT_EVALUATION_POLICIES
         for name, value in DEFAULT_TRAINING.items():
-            setattr(self, name, value)
+            setattr(self, name, copy.deepcopy(value))  # no config shares the schedule list
         # Observation normalisation (RLlib's MeanStdFilter connector; design.md §2).
         self.observation_filter = DEFAULT_OBSERVATION_FILTER
         # One env copy per member unless set: see `num_envs_per_env_runner`.
@@ -207,10 +210,13 @@ class DEPOConfig(PPOConfig):
         """The config a checkpoint saved (``Algorithm.from_checkpoint``). A state from
         before ``kl_adaptation`` existed adapted each KL coefficient on the penalty's
         KL: it comes back with ``kl_adaptation="penalty"``, not today's default, so
-        that such a checkpoint resumes the run it was saved from."""
+        that such a checkpoint resumes the run it was saved from. Likewise a state
+        from before ``kl_target_schedule`` existed had a constant ``kl_target``."""
         config = super().from_state(state)
         if isinstance(config, DEPOConfig) and "kl_adaptation" not in state:
             config.kl_adaptation = "penalty"
+        if isinstance(config, DEPOConfig) and "kl_target_schedule" not in state:
+            config.kl_target_schedule = None  # saved before the setting: constant kl_target
         return config
 
     @classmethod
@@ -335,7 +341,9 @@ class DEPOConfig(PPOConfig):
     def update_from_dict(self, config_dict: Dict[str, Any]) -> Self:
         """RLlib's, with every key checked first: an unknown key (``num_polices``) is an
         error naming the nearest valid one, ``model_config`` sets the model config
-        and the old stack's ``model`` is refused with the fix (`rllib_depo.config_keys`)."""
+        and the old stack's ``model`` is refused with the fix (`rllib_depo.config_keys`).
+        A dict that sets ``kl_target`` and not ``kl_target_schedule`` gets that constant
+        target, as ``.training(kl_target=...)`` does, not the default schedule."""
         from rllib_depo.config_keys import to_attribute_names, unknown_key_message
 
         # An AlgorithmConfig passed as a dict (RLlib's `default_resource_request` does):
@@ -356,6 +364,9 @@ class DEPOConfig(PPOConfig):
         super().update_from_dict(to_attribute_names(config_dict))
         if follows_k:
             self._num_envs_per_env_runner_user = None
+        if "kl_target" in config_dict and "kl_target_schedule" not in config_dict:
+            # A constant target asked for (Tune, YAML), as `.training(kl_target=...)`.
+            self.kl_target_schedule = None
         return self
 
     @override(AlgorithmConfig)
@@ -519,9 +530,13 @@ class DEPOConfig(PPOConfig):
                 to 0.01 over the first 500k steps and holds the last value after.
                 PPO's rule reads it once per iteration at the lifetime env steps
                 sampled (``num_env_steps_sampled_lifetime``), the step count RLlib's
-                ``lr`` schedules read. None (default, the paper's and RLlib's):
-                the constant ``kl_target``. When set it replaces ``kl_target``
-                (which ``ppo_config_like`` still copies: PPO's target is a constant).
+                ``lr`` schedules read. Default ``[[0, 0.1], [500_000, 0.01]]``, the
+                learning study's round 9 (chosen at 1M env steps). None (the
+                paper's and RLlib's): the constant ``kl_target``. When set it
+                replaces ``kl_target``; setting ``kl_target`` without it (here or in
+                a dict config) clears it, for that constant target.
+                ``ppo_config_like`` copies the constant ``kl_target`` (PPO's target
+                is a constant), and IPPO uses the constant too.
             bounded_diversity: Measure Eq. 19 on action means clipped to the
                 bounds the env enforces ([-1, 1] under RLlib's
                 ``normalize_actions``, else the action space's bounds), so that
@@ -534,8 +549,9 @@ class DEPOConfig(PPOConfig):
                 critic and DVN are each clipped to ``grad_clip`` on their own.
             **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
                 (``DEFAULT_TRAINING``) differ from PPO's: ``kl_coeff`` 0.2
-                (adapted per member against ``kl_target`` 0.01, on its own step:
-                ``kl_adaptation``), ``grad_clip`` 10
+                (adapted per member on its own step, ``kl_adaptation``, against
+                ``kl_target_schedule``'s 0.1 falling to 0.01; ``kl_target`` 0.01
+                where that is None), ``grad_clip`` 10
                 (applied per member), ``lr`` 3e-4, ``lambda_`` 0.95,
                 ``train_batch_size`` 2000, ``minibatch_size`` 64, ``num_epochs``
                 10, ``vf_clip_param`` inf. ``entropy_coeff`` (0) adds an entropy bonus to
@@ -545,6 +561,9 @@ class DEPOConfig(PPOConfig):
             This updated config.
         """
         super().training(**kwargs)
+        if "kl_target" in kwargs and kl_target_schedule is NotProvided:
+            # A constant target asked for: the default schedule would override it.
+            self.kl_target_schedule = None
         if num_policies is not NotProvided:
             self.num_policies = num_policies
         for name, value in (

@@ -26,6 +26,8 @@ class IPPOConfig(DEPOConfig):
         # On its own rows a member's KL to the behaviour policy is its own step, so
         # "own_step" would read the same KL after an extra pass over the batch.
         self.kl_adaptation = "penalty"
+        # K independent PPO policies: PPO's constant kl_target.
+        self.kl_target_schedule = None
 
     @override(DEPOConfig)
     def validate(self) -> None:

@@ -152,14 +152,19 @@ def small_depo_config(env="Pendulum-v1", k=3, batch=300, config_cls=None, **trai
 
     DEPO's configs start from the paper's mechanisms (diversity on, each critic on its
     member's rows, the KL coefficient adapted on the penalty's KL, no observation
-    filter), which most unit tests check against their references; a test that needs
+    filter, a constant kl_target), which most unit tests check against their references; a test that needs
     the defaults passes them."""
     from rllib_depo import DEPOConfig
 
     kw = dict(num_policies=k, train_batch_size=batch, minibatch_size=batch, num_epochs=1)
     observation_filter = training.pop("observation_filter", "NoFilter")
     if config_cls is None:
-        kw.update(use_diversity=True, critic_on_shared_batch=False, kl_adaptation="penalty")
+        kw.update(
+            use_diversity=True,
+            critic_on_shared_batch=False,
+            kl_adaptation="penalty",
+            kl_target_schedule=None,
+        )
     kw.update(training)
     return (
         (config_cls or DEPOConfig)()

@@ -316,6 +316,24 @@ def test_a_kl_target_schedule_survives_the_config_round_trips():
     assert ppo_config_like(config).kl_target == config.kl_target == 0.01
 
 
+def test_the_default_schedule_gives_way_to_a_constant_kl_target():
+    """DEPOConfig() schedules kl_target (round 9); asking for a constant kl_target,
+    by method or by dict (Tune, YAML), gets that constant; the paper's preset, IPPO
+    and PPO keep RLlib's constant target; no two configs share the schedule's list."""
+    default = [[0, 0.1], [500_000, 0.01]]
+    assert DEPOConfig().kl_target_schedule == default
+    assert DEPOConfig().training(kl_target=0.02).kl_target_schedule is None
+    assert DEPOConfig.from_dict({"kl_target": 0.02}).kl_target_schedule is None
+    both = DEPOConfig().training(kl_target=0.02, kl_target_schedule=[[0, 0.2], [10, 0.02]])
+    assert both.kl_target_schedule == [[0, 0.2], [10, 0.02]]
+    assert DEPOConfig.from_dict(DEPOConfig().to_dict()).kl_target_schedule == default
+    assert DEPOConfig.paper().kl_target_schedule is None
+    assert IPPOConfig().kl_target_schedule is None
+    first = DEPOConfig()
+    first.kl_target_schedule[1][1] = 0.5
+    assert DEPOConfig().kl_target_schedule == default
+
+
 @pytest.mark.parametrize("config_cls", [DEPOConfig, IPPOConfig])
 def test_a_config_saved_before_kl_adaptation_comes_back_with_the_rule_it_trained_with(
     config_cls,

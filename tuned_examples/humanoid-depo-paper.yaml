@@ -35,6 +35,7 @@ humanoid-depo-paper:
     use_two_side_clip: true
     kl_reference: behaviour
     kl_adaptation: penalty
+    kl_target_schedule: null
     bounded_diversity: false
     grad_clip_scope: member
     critic_on_shared_batch: false
