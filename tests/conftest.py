@@ -151,9 +151,9 @@ def small_depo_config(env="Pendulum-v1", k=3, batch=300, config_cls=None, **trai
     """A DEPO (or ``config_cls``) config that builds in a second: small nets, local env runner.
 
     DEPO's configs start from the paper's mechanisms (diversity on, each critic on its
-    member's rows, the KL coefficient adapted on the penalty's KL, no observation
-    filter, a constant kl_target), which most unit tests check against their references; a test that needs
-    the defaults passes them."""
+    member's rows, the KL coefficient adapted on the penalty's KL against a constant
+    kl_target, no observation filter), which most unit tests check against their
+    references; a test that needs the defaults passes them."""
     from rllib_depo import DEPOConfig
 
     kw = dict(num_policies=k, train_batch_size=batch, minibatch_size=batch, num_epochs=1)
