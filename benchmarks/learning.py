@@ -22,6 +22,8 @@ Phases (``PHASES``):
 - ``confirmation``: Hopper-v5 and Walker2d-v5, 1M env steps, seeds 0-2: DEPO with
   the chosen defaults, DEPO with the paper's mechanisms, PPO, IPPO; one experiment
   per seed (``{env}-{variant}-seed{n}``), run seed by seed (see ``jobs``).
+- ``more-seeds``: the confirmation's protocol on seeds 3-4 for ``DEPOConfig()`` and
+  PPO; the report pools them with the confirmation's seeds 0-2.
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
   learner in fp32 and under bf16 autocast (``learner_precision``). Needs a CPU with
   bf16 instructions (AVX512-BF16 / AMX): elsewhere DEPO refuses bf16 before training.
@@ -410,6 +412,20 @@ PHASES = {
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
+    },
+    # Added 2026-12-18 (round 10): two more seeds of DEPOConfig() and PPO, the
+    # confirmation's protocol, so that the two compare over seeds 0-4 ("pools_with":
+    # the report's pooled table). Three seeds left DEPO level with PPO within noise.
+    # No in-training evaluation: the confirmation's only drew curves.
+    "more-seeds": {
+        "envs": ("Hopper", "Walker2d"),
+        "steps": CONFIRMATION_STEPS,
+        "seeds": (3, 4),
+        "eval_every": None,
+        "per_seed": True,
+        "variants": ("depo-default-klstep-kltsched", "ppo"),
+        "keep_final_checkpoints": True,
+        "pools_with": "confirmation",
     },
 }
 
