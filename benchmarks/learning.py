@@ -1274,6 +1274,62 @@ def paired_table(rows, phase: str) -> str:
     return "\n".join(out)
 
 
+def _sample_var(xs) -> float:
+    m = sum(xs) / len(xs)
+    return sum((x - m) ** 2 for x in xs) / (len(xs) - 1) if len(xs) > 1 else float("nan")
+
+
+def pooled_table(rows, phase: str) -> str:
+    """A ``pools_with`` phase's variants over its seeds and the other phase's: per env,
+    the per-seed scores, the ratio of means to PPO's, and d = mean ensemble - mean PPO
+    policy with the standard error of a difference of two independent means,
+    sqrt(s_A^2 / n_A + s_P^2 / n_P) (sample variances over seeds; a seed pairs only the
+    evaluation start states, not the two algorithms' training). The verdict is round
+    10's rule (docs/learning.md): "ahead" if d > 2 SE, "behind" if d < -2 SE, else
+    "level"."""
+    spec = PHASES[phase]
+    phases = (spec["pools_with"], phase)
+    out = [
+        "| env | variant | seeds | per seed (PPO: policy) | mean | / PPO | d = mean - PPO "
+        "+- SE | verdict | ensemble - best member, per seed |",
+        "|" + " --- |" * 9,
+    ]
+
+    def pick(env, variant):
+        sel = [
+            r
+            for r in rows
+            if r["phase"] in phases and r["env"] == f"{env}-v5" and r["preset"] == variant
+        ]
+        return sorted(sel, key=lambda r: r["seed"])
+
+    for env in spec["envs"]:
+        ppo = [r["policy"] for r in pick(env, "ppo")]
+        for variant in spec["variants"]:
+            sel = pick(env, variant)
+            if not sel:
+                continue
+            is_ppo = VARIANTS[variant][0] == "PPO"
+            xs = [r["policy"] if is_ppo else r["ensemble"] for r in sel]
+            seeds = "/".join(str(r["seed"]) for r in sel)
+            cells = [" / ".join(f"{x:.0f}" for x in xs), f"{sum(xs) / len(xs):.0f}"]
+            if is_ppo or not ppo:
+                cells += ["1" if is_ppo else "n/a", "n/a", "n/a", "n/a"]
+            else:
+                d = sum(xs) / len(xs) - sum(ppo) / len(ppo)
+                se = math.sqrt(_sample_var(xs) / len(xs) + _sample_var(ppo) / len(ppo))
+                verdict = "ahead" if d > 2 * se else "behind" if d < -2 * se else "level"
+                gaps = " / ".join(f"{r['ensemble'] - r['best_member']:+.0f}" for r in sel)
+                cells += [
+                    f"{sum(xs) / len(xs) / (sum(ppo) / len(ppo)):.2f}x",
+                    f"{d:+.0f} +- {se:.0f}",
+                    verdict,
+                    gaps,
+                ]
+            out.append(f"| {env}-v5 | {variant} | {seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def report(args) -> str:
     rows = load_rows(args.storage)
     os.makedirs(DOCS, exist_ok=True)
@@ -1310,6 +1366,13 @@ def report(args) -> str:
                     "the other way round, so no episode scores the member it chose):",
                     "",
                     paired,
+                ]
+            if spec.get("pools_with"):
+                parts += [
+                    "",
+                    f"### {phase} pooled with {spec['pools_with']}: every seed of both",
+                    "",
+                    pooled_table(rows, phase),
                 ]
             for n, rescored in sorted(load_rescored(phase).items()):
                 parts += [
