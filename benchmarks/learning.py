@@ -277,6 +277,18 @@ def _variants():
             "kl_target_schedule": [[0, 0.1], [CONFIRMATION_STEPS // 2, BASE["kl_target"]]],
         },
     )
+    # Round 11 (added 2026-12-18): round 9's members flew apart while the target was
+    # large and came back together as it fell (member_spread ~0.01 over the last 100
+    # iterations); the same fall stretched over the whole 1M budget, so the target is
+    # still 0.055 at 500k and reaches 0.01 only at the end (round 3's constant 0.1
+    # swung late; this one shrinks the late steps, but later).
+    v["depo-default-klstep-kltsched-long"] = (
+        "DEPO",
+        {
+            **v["depo-default-klstep"][1],
+            "kl_target_schedule": [[0, 0.1], [CONFIRMATION_STEPS, BASE["kl_target"]]],
+        },
+    )
     assert v["depo-default-klstep-kltsched"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
         "depo-default-klstep-kltsched is no longer DEPOConfig()'s mechanisms"
     )
@@ -409,6 +421,8 @@ PHASES = {
             # Added 2026-12-18 (round 9): the default with kl_target scheduled from 0.1
             # to 0.01 over the first 500k steps (see _variants).
             "depo-default-klstep-kltsched",
+            # Added 2026-12-18 (round 11): the schedule's fall over the whole budget.
+            "depo-default-klstep-kltsched-long",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
