@@ -1288,16 +1288,11 @@ def paired_table(rows, phase: str) -> str:
     return "\n".join(out)
 
 
-def _sample_var(xs) -> float:
-    m = sum(xs) / len(xs)
-    return sum((x - m) ** 2 for x in xs) / (len(xs) - 1) if len(xs) > 1 else float("nan")
-
-
 def pooled_table(rows, phase: str) -> str:
     """A ``pools_with`` phase's variants over its seeds and the other phase's: per env,
     the per-seed scores, the ratio of means to PPO's, and d = mean ensemble - mean PPO
     policy with the standard error of a difference of two independent means,
-    sqrt(s_A^2 / n_A + s_P^2 / n_P) (sample variances over seeds; a seed pairs only the
+    sqrt(se_A^2 + se_P^2) (``_mean_se`` over seeds; a seed pairs only the
     evaluation start states, not the two algorithms' training). The verdict is round
     10's rule (docs/learning.md): "ahead" if d > 2 SE, "behind" if d < -2 SE, else
     "level"."""
@@ -1319,6 +1314,7 @@ def pooled_table(rows, phase: str) -> str:
 
     for env in spec["envs"]:
         ppo = [r["policy"] for r in pick(env, "ppo")]
+        ppo_mean, ppo_se = _mean_se(ppo) if ppo else (None, None)
         for variant in spec["variants"]:
             sel = pick(env, variant)
             if not sel:
@@ -1326,16 +1322,16 @@ def pooled_table(rows, phase: str) -> str:
             is_ppo = VARIANTS[variant][0] == "PPO"
             xs = [r["policy"] if is_ppo else r["ensemble"] for r in sel]
             seeds = "/".join(str(r["seed"]) for r in sel)
-            cells = [" / ".join(f"{x:.0f}" for x in xs), f"{sum(xs) / len(xs):.0f}"]
+            mean, se = _mean_se(xs)
+            cells = [" / ".join(f"{x:.0f}" for x in xs), f"{mean:.0f}"]
             if is_ppo or not ppo:
                 cells += ["1" if is_ppo else "n/a", "n/a", "n/a", "n/a"]
             else:
-                d = sum(xs) / len(xs) - sum(ppo) / len(ppo)
-                se = math.sqrt(_sample_var(xs) / len(xs) + _sample_var(ppo) / len(ppo))
+                d, se = mean - ppo_mean, math.hypot(se, ppo_se)
                 verdict = "ahead" if d > 2 * se else "behind" if d < -2 * se else "level"
                 gaps = " / ".join(f"{r['ensemble'] - r['best_member']:+.0f}" for r in sel)
                 cells += [
-                    f"{sum(xs) / len(xs) / (sum(ppo) / len(ppo)):.2f}x",
+                    f"{mean / ppo_mean:.2f}x",
                     f"{d:+.0f} +- {se:.0f}",
                     verdict,
                     gaps,
