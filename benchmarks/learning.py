@@ -289,6 +289,13 @@ def _variants():
             "kl_target_schedule": [[0, 0.1], [CONFIRMATION_STEPS, BASE["kl_target"]]],
         },
     )
+    # Round 12 (added 2026-12-18): the ensemble's size. DEPOConfig()'s members end 1M
+    # steps ~0.01 apart (member_spread), so Eq. 6 adds little to one member, and each
+    # member's own rows are 1/K of the shared batch. The default with K = 3 (the paper's
+    # Table 2 has K = 3 below K = 5 at its budget): 3 env copies (DEPO needs a multiple
+    # of K), so RLlib's rollout fragment is 667 and an iteration samples 2001 steps, not
+    # 2000 (0.05% more per iteration; the stop is the same 1M env steps).
+    v["depo-default-k3"] = ("DEPO", {**v["depo-default-klstep-kltsched"][1], "num_policies": 3})
     assert v["depo-default-klstep-kltsched"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
         "depo-default-klstep-kltsched is no longer DEPOConfig()'s mechanisms"
     )
@@ -423,6 +430,8 @@ PHASES = {
             "depo-default-klstep-kltsched",
             # Added 2026-12-18 (round 11): the schedule's fall over the whole budget.
             "depo-default-klstep-kltsched-long",
+            # Added 2026-12-18 (round 12): the default with K = 3 (see _variants).
+            "depo-default-k3",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
@@ -457,14 +466,14 @@ def make_config(env: str, variant: str, eval_every):
     settings = dict(settings)
     obs_filter = settings.pop("observation_filter", "NoFilter")
     precision = settings.pop("learner_precision", "fp32")
+    # K members, one env copy each (PPO and IPPO keep NUM_POLICIES env copies).
+    k = settings.pop("num_policies", NUM_POLICIES)
     cls = IPPOConfig if algo == "IPPO" else DEPOConfig
     config = (
         cls()
         .environment(f"{env}-v5")
-        .env_runners(
-            num_env_runners=0, num_envs_per_env_runner=NUM_POLICIES, observation_filter=obs_filter
-        )
-        .training(num_policies=NUM_POLICIES, **{**BASE, **settings})
+        .env_runners(num_env_runners=0, num_envs_per_env_runner=k, observation_filter=obs_filter)
+        .training(num_policies=k, **{**BASE, **settings})
         .learners(learner_precision=precision)
         .rl_module(model_config=dict(MODEL))
         .evaluation(
