@@ -1019,11 +1019,15 @@ CURVE_KEYS = {
 
 
 def _curve(trial_dir: str) -> dict:
-    rows = []
+    # A trial resumed from a checkpoint writes the iterations after that checkpoint
+    # again: keep each iteration's last row (the resumed run's), in iteration order.
+    by_iteration = {}
     with open(os.path.join(trial_dir, "result.json")) as f:
         for line in f:
             with contextlib.suppress(json.JSONDecodeError):
-                rows.append(json.loads(line))
+                row = json.loads(line)
+                by_iteration[row.get("training_iteration", len(by_iteration))] = row
+    rows = [by_iteration[i] for i in sorted(by_iteration)]
 
     def get(r, path):
         for part in path.split("/"):
