@@ -1026,7 +1026,7 @@ def _curve(trial_dir: str) -> dict:
         for line in f:
             with contextlib.suppress(json.JSONDecodeError):
                 row = json.loads(line)
-                by_iteration[row.get("training_iteration", len(by_iteration))] = row
+                by_iteration[row["training_iteration"]] = row
     rows = [by_iteration[i] for i in sorted(by_iteration)]
 
     def get(r, path):
