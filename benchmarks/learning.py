@@ -1029,10 +1029,13 @@ def _curve(trial_dir: str) -> dict:
                 by_iteration[row["training_iteration"]] = row
     rows = [by_iteration[i] for i in sorted(by_iteration)]
 
+    def value(v):
+        return round(v, 5) if isinstance(v, (int, float)) and math.isfinite(v) else None
+
     def get(r, path):
         for part in path.split("/"):
             r = r.get(part) if isinstance(r, dict) else None
-        return round(r, 5) if isinstance(r, (int, float)) and math.isfinite(r) else None
+        return value(r)
 
     out = {name: [get(r, key) for r in rows] for name, key in CURVE_KEYS.items()}
     members = sorted(
@@ -1043,7 +1046,11 @@ def _curve(trial_dir: str) -> dict:
             if k.endswith("/episode_return_mean") and k.startswith("member_")
         }
     )
-    out["members"] = {m.split("/")[0]: [get(r, "env_runners/" + m) for r in rows] for m in members}
+    # Member keys are flat ("member_0/episode_return_mean" inside env_runners), not nested:
+    # read them whole (before 2026-12-22 this split them on "/" and kept only None).
+    out["members"] = {
+        m.split("/")[0]: [value((r.get("env_runners") or {}).get(m)) for r in rows] for m in members
+    }
     return out
 
 
@@ -1438,23 +1445,70 @@ def write_tables(path: str, text: str) -> None:
         f.write(new)
 
 
-def plot(args) -> None:
-    from rllib_depo.tools.plotting import plot_results
+# `--plot`: the confirmation's curves of what the study compares (the issue's four), from
+# the committed snapshots, so a session whose storage holds only its own trials draws
+# the same figure from every seed done so far.
+PLOT_VARIANTS = {
+    "depo-default-klstep-kltsched": "DEPO, DEPOConfig()",
+    "depo-paper": "DEPO, DEPOConfig.paper() mechanisms",
+    "ppo": "PPO",
+    "ippo": "IPPO",
+}
 
-    for phase, spec in PHASES.items():
-        for env in spec["envs"]:
-            dirs = [
-                os.path.join(args.storage, phase, name)
-                for e, _, _, name in jobs(phase)
-                if e == env
-                and os.path.exists(os.path.join(args.storage, phase, name, "final.json"))
-            ]
-            if dirs and phase == "confirmation":
-                plot_results(
-                    dirs,
-                    os.path.join(DOCS, f"learning_{env.lower()}.png"),
-                    title=f"{env}-v5, {spec['steps']} env steps, seeds {list(spec['seeds'])}",
-                )
+
+def _snapshot_results(curve: dict) -> list:
+    """A committed curve (`_curve`) as RLlib result dicts, without its in-training
+    evaluations: before 2026-12-18 those of filtered runs could run on an empty
+    observation filter (docs/learning.md, protocol), so the figure draws training returns
+    and the final scores stay in the tables."""
+    results = []
+    for i in range(len(curve["steps"])):
+        r = {}
+        for name, key in CURVE_KEYS.items():
+            value = curve[name][i]
+            if name.startswith("eval_") or value is None:
+                continue
+            *parents, leaf = key.split("/")
+            d = r
+            for part in parents:
+                d = d.setdefault(part, {})
+            d[leaf] = value
+        for member, values in curve["members"].items():
+            if values[i] is not None:
+                r.setdefault("env_runners", {})[f"{member}/episode_return_mean"] = values[i]
+        results.append(r)
+    return results
+
+
+def plot(args) -> None:
+    from rllib_depo.tools.plotting import Run, plot_runs, trial_from_results
+
+    spec = PHASES["confirmation"]
+    for env in spec["envs"]:
+        runs = []
+        for variant, label in PLOT_VARIANTS.items():
+            algo, settings = VARIANTS[variant]
+            trials = []
+            for seed in spec["seeds"]:
+                name = experiment_name(env, variant, seed)
+                path = os.path.join(SNAPSHOT, "confirmation", name + ".json")
+                if not os.path.exists(path):
+                    continue
+                with open(path) as f:
+                    curves = json.load(f)["curves"]
+                for curve in curves.values():
+                    params = {**settings, "seed": seed}
+                    results = _snapshot_results(curve)
+                    trials.append(trial_from_results(path, path, results, params, algo))
+            if trials:
+                runs.append(Run(label, algo, variant, trials))
+        if runs:
+            plot_runs(
+                runs,
+                os.path.join(DOCS, f"learning_{env.lower()}.png"),
+                title=f"{env}-v5, {spec['steps']} env steps, seeds {list(spec['seeds'])}; "
+                "training returns (stochastic), final deterministic scores in docs/learning.md",
+            )
 
 
 def main(argv=None):

@@ -194,7 +194,12 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
     results = _read_results(path)
     params = _read_params(os.path.join(trial_dir, PARAMS_FILE)) or results[-1].get("config") or {}
     algo = _algorithm(trial_dir, results[-1].get("trial_id"), params, names)
+    return trial_from_results(trial_dir, path, results, params, algo), algo
 
+
+def trial_from_results(trial_dir: str, path: str, results, params: dict, algo: str) -> Trial:
+    """The ``Trial`` of ``results`` (RLlib result dicts, one per iteration) of an ``algo``
+    run with ``params``; ``path`` names where they came from in error messages."""
     rows = [(float(r[STEPS]), r) for r in results if _finite(r.get(STEPS))]
     if not rows:
         raise UserInputError(
@@ -254,7 +259,7 @@ def _load_trial(trial_dir: str, names: dict) -> Tuple[Trial, str]:
             series[EVAL_MEMBER_MEAN] = _row_reduce(evaluated_members, np.mean)
             series[EVAL_MEMBER_BEST] = _row_reduce(evaluated_members, np.max)
     series = {k: np.asarray(v, dtype=float) for k, v in series.items()}
-    return Trial(trial_dir, params.get("seed"), steps, series, params), algo
+    return Trial(trial_dir, params.get("seed"), steps, series, params)
 
 
 def evaluated(result: dict) -> bool:
@@ -392,7 +397,7 @@ _RETURN_STYLES = [
     (EVAL_MEMBER_MEAN, ":", 1.5, "mean of members, evaluation"),
     (TRAIN_MEMBER_BEST, "--", 1.3, "best member, training"),
     (TRAIN_MEMBER_MEAN, ":", 1.5, "mean of members, training"),
-    (TRAIN_RETURN, "-.", 1.3, "training return (PPO)"),
+    (TRAIN_RETURN, "-.", 1.3, "training return (PPO; DEPO / IPPO: all members' episodes)"),
 ]
 
 
@@ -434,7 +439,11 @@ def _check_output(output) -> str:
 def plot_results(result_dirs, output, title: Optional[str] = None) -> str:
     """Draw the learning curves of the runs below ``result_dirs`` into the PNG ``output``
     and return its path."""
-    runs = load_runs(result_dirs)
+    return plot_runs(load_runs(result_dirs), output, title)
+
+
+def plot_runs(runs: Sequence[Run], output, title: Optional[str] = None) -> str:
+    """Draw the learning curves of ``runs`` into the PNG ``output`` and return its path."""
     out = _check_output(output)
 
     import matplotlib
