@@ -296,6 +296,16 @@ def _variants():
     # of K), so RLlib's rollout fragment is 667 and an iteration samples 2001 steps, not
     # 2000 (0.05% more per iteration; the stop is the same 1M env steps).
     v["depo-default-k3"] = ("DEPO", {**v["depo-default-klstep-kltsched"][1], "num_policies": 3})
+    # Round 13 (added 2026-12-22): the default with each member's actor clipped on its own
+    # (grad_clip_scope="network"). With "member" one global-norm clip of 10 covers actor,
+    # critic and DVN together, and the critic's squared error on raw returns is in the
+    # hundreds early on (vf_loss 50-450 over iterations 1-50, ~1 by 400), so the critic's
+    # gradient sets the actor's step then; the issue's diagnosis 4. Never run alone on the
+    # default (round 6's depo-all-no-klown-sc had it with diversity and tau 0.05).
+    v["depo-default-clipnet"] = (
+        "DEPO",
+        {**v["depo-default-klstep-kltsched"][1], "grad_clip_scope": "network"},
+    )
     assert v["depo-default-klstep-kltsched"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
         "depo-default-klstep-kltsched is no longer DEPOConfig()'s mechanisms"
     )
@@ -432,6 +442,8 @@ PHASES = {
             "depo-default-klstep-kltsched-long",
             # Added 2026-12-18 (round 12): the default with K = 3 (see _variants).
             "depo-default-k3",
+            # Added 2026-12-22 (round 13): the default with separate clips (see _variants).
+            "depo-default-clipnet",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
