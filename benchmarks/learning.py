@@ -22,8 +22,9 @@ Phases (``PHASES``):
 - ``confirmation``: Hopper-v5 and Walker2d-v5, 1M env steps, seeds 0-2: DEPO with
   the chosen defaults, DEPO with the paper's mechanisms, PPO, IPPO; one experiment
   per seed (``{env}-{variant}-seed{n}``), run seed by seed (see ``jobs``).
-- ``more-seeds``: the confirmation's protocol on seeds 3-4 for ``DEPOConfig()`` and
-  PPO; the report pools them with the confirmation's seeds 0-2.
+- ``more-seeds``: the confirmation's protocol on seeds 3-4 for ``DEPOConfig()``
+  (that of rounds 9-12 and that of round 13) and PPO; the report pools them with the
+  confirmation's seeds 0-2.
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
   learner in fp32 and under bf16 autocast (``learner_precision``). Needs a CPU with
   bf16 instructions (AVX512-BF16 / AMX): elsewhere DEPO refuses bf16 before training.
@@ -168,9 +169,9 @@ SHARED_CRITIC = {"critic_on_shared_batch": True}
 
 def _default_mechanisms():
     """DEPOConfig()'s own settings (those PPO does not have), and a check that the
-    study's shared settings are DEPOConfig()'s (DEPOConfig() is
-    depo-default-klstep-kltsched; "depo" is the default before round 7 and
-    depo-default-klstep the default of rounds 7-8, see _variants)."""
+    study's shared settings are DEPOConfig()'s (DEPOConfig() is depo-default-clipnet;
+    "depo" is the default before round 7, depo-default-klstep the default of rounds 7-8
+    and depo-default-klstep-kltsched that of rounds 9-12, see _variants)."""
     from rllib_depo.baselines import depo_own_settings
     from rllib_depo.depo import DEFAULT_MODEL, DEFAULT_OBSERVATION_FILTER, DEFAULT_TRAINING
 
@@ -235,11 +236,14 @@ def _variants():
     # keep the settings they were run with.
     # Round 9 made kl_target_schedule the default: DEPOConfig() is now
     # depo-default-klstep-kltsched (checked below); "default" keeps the constant target.
+    # Round 13 made grad_clip_scope="network" the default: DEPOConfig() is now
+    # depo-default-clipnet (checked below); "default" keeps the one clip per member.
     default = {
         **PAPER,
         **DEFAULT_MECHANISMS,
         "kl_adaptation": "penalty",
         "kl_target_schedule": None,
+        "grad_clip_scope": "member",
     }
     v["depo"] = ("DEPO", dict(default))
     # Round 3 (after the confirmation's seeds 0-1: the default's members stay ~0.003
@@ -306,8 +310,8 @@ def _variants():
         "DEPO",
         {**v["depo-default-klstep-kltsched"][1], "grad_clip_scope": "network"},
     )
-    assert v["depo-default-klstep-kltsched"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
-        "depo-default-klstep-kltsched is no longer DEPOConfig()'s mechanisms"
+    assert v["depo-default-clipnet"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
+        "depo-default-clipnet is no longer DEPOConfig()'s mechanisms"
     )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
@@ -458,7 +462,9 @@ PHASES = {
         "seeds": (3, 4),
         "eval_every": None,
         "per_seed": True,
-        "variants": ("depo-default-klstep-kltsched", "ppo"),
+        # Added 2026-12-22: round 13 made depo-default-clipnet DEPOConfig(); its seeds
+        # 3-4 against the same PPO seeds.
+        "variants": ("depo-default-klstep-kltsched", "ppo", "depo-default-clipnet"),
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",
     },
@@ -1461,7 +1467,7 @@ def write_tables(path: str, text: str) -> None:
 # the committed snapshots, so a session whose storage holds only its own trials draws
 # the same figure from every seed done so far.
 PLOT_VARIANTS = {
-    "depo-default-klstep-kltsched": "DEPO, DEPOConfig()",
+    "depo-default-clipnet": "DEPO, DEPOConfig()",
     "depo-paper": "DEPO, DEPOConfig.paper() mechanisms",
     "ppo": "PPO",
     "ippo": "IPPO",

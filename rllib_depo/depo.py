@@ -96,7 +96,8 @@ DEFAULT_TRAINING = {
     # The study's round 9: kl_target 0.1 falling linearly to 0.01 over the first 500k
     # env steps, then 0.01 (`kl_target_schedule`; setting kl_target alone clears it).
     "kl_target_schedule": [[0, 0.1], [500_000, 0.01]],
-    "grad_clip_scope": "member",
+    # The study's round 13: each member's actor, critic and DVN clipped on their own.
+    "grad_clip_scope": "network",
     "use_dvn": True,
     "use_delayed_update": True,
     "use_two_side_clip": True,
@@ -545,14 +546,16 @@ class DEPOConfig(PPOConfig):
             grad_clip_scope: What one ``grad_clip`` global-norm clip covers.
                 "member" (the paper's single clip per member): member k's actor,
                 critic and DVN together, so a large critic gradient (raw MuJoCo
-                returns) shrinks the actor's step. "network": member k's actor,
-                critic and DVN are each clipped to ``grad_clip`` on their own.
+                returns) shrinks the actor's step. "network" (the default since
+                round 13 of the learning study): member k's actor, critic and DVN
+                are each clipped to ``grad_clip`` on their own.
             **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
                 (``DEFAULT_TRAINING``) differ from PPO's: ``kl_coeff`` 0.2
                 (adapted per member on its own step, ``kl_adaptation``, against
                 ``kl_target_schedule``'s 0.1 falling to 0.01; ``kl_target`` 0.01
                 where that is None), ``grad_clip`` 10
-                (applied per member), ``lr`` 3e-4, ``lambda_`` 0.95,
+                (per network of each member, ``grad_clip_scope``), ``lr`` 3e-4,
+                ``lambda_`` 0.95,
                 ``train_batch_size`` 2000, ``minibatch_size`` 64, ``num_epochs``
                 10, ``vf_clip_param`` inf. ``entropy_coeff`` (0) adds an entropy bonus to
                 the task loss.

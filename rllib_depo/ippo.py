@@ -26,8 +26,10 @@ class IPPOConfig(DEPOConfig):
         # On its own rows a member's KL to the behaviour policy is its own step, so
         # "own_step" would read the same KL after an extra pass over the batch.
         self.kl_adaptation = "penalty"
-        # K independent PPO policies: PPO's constant kl_target.
+        # K independent PPO policies: PPO's constant kl_target, and PPO's one gradient
+        # clip over each policy's actor and critic together.
         self.kl_target_schedule = None
+        self.grad_clip_scope = "member"
 
     @override(DEPOConfig)
     def validate(self) -> None:

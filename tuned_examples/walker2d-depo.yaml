@@ -31,7 +31,7 @@ walker2d-depo:
     kl_reference: behaviour
     kl_adaptation: own_step
     kl_target_schedule: [[0, 0.1], [500000, 0.01]]
-    grad_clip_scope: member
+    grad_clip_scope: network
     use_dvn: true
     use_delayed_update: true
     use_two_side_clip: true
