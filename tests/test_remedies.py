@@ -458,6 +458,18 @@ def test_gradient_clipping_scope_against_norms_of_the_unclipped_gradients(scope)
             np.testing.assert_allclose(np.linalg.norm(clipped[name], axis=1), clip, rtol=1e-4)
 
 
+def test_default_clip_scope_is_per_network_and_ippo_and_paper_clip_per_member():
+    """DEPOConfig() clips each network on its own (round 13); the paper's preset and IPPO,
+    K PPO policies, keep the one clip over actor and critic that RLlib's PPO applies to
+    its module; a dict (Tune, YAML) still chooses either, and survives a round trip."""
+    assert DEPOConfig().grad_clip_scope == "network"
+    assert DEPOConfig.paper().grad_clip_scope == "member"
+    assert IPPOConfig().grad_clip_scope == "member"
+    assert DEPOConfig.from_dict({"grad_clip_scope": "member"}).grad_clip_scope == "member"
+    assert DEPOConfig.from_dict(DEPOConfig().to_dict()).grad_clip_scope == "network"
+    assert IPPOConfig.from_dict(IPPOConfig().to_dict()).grad_clip_scope == "member"
+
+
 # ---- observation_filter ----------------------------------------------------------
 
 
