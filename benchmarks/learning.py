@@ -1190,17 +1190,21 @@ def restore_unfinished(phase_dir: str, phase: str, name: str) -> bool:
 
 
 def load_rows(storage: str):
-    """Every finished experiment's rows: this storage's, and earlier sessions' snapshots."""
-    rows, seen = [], set()
+    """Every finished experiment's rows: this storage's, and earlier sessions' snapshots
+    (the storage's where both hold an experiment), phase by phase and experiment by
+    experiment in name order, so that the order does not depend on what the storage
+    holds (docs/learning.json's diffs then show only new rows)."""
+    rows = []
     for phase in PHASES:
-        for path in sorted(glob.glob(os.path.join(storage, phase, "*", "final.json"))):
-            seen.add((phase, os.path.basename(os.path.dirname(path))))
-            with open(path) as f:
+        found = {
+            os.path.basename(path)[:-5]: path
+            for path in glob.glob(os.path.join(SNAPSHOT, phase, "*.json"))
+        }
+        for path in glob.glob(os.path.join(storage, phase, "*", "final.json")):
+            found[os.path.basename(os.path.dirname(path))] = path
+        for name in sorted(found):
+            with open(found[name]) as f:
                 rows += json.load(f)["rows"]
-        for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "*.json"))):
-            if (phase, os.path.basename(path)[:-5]) not in seen:
-                with open(path) as f:
-                    rows += json.load(f)["rows"]
     return rows
 
 
