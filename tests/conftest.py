@@ -152,8 +152,8 @@ def small_depo_config(env="Pendulum-v1", k=3, batch=300, config_cls=None, **trai
 
     DEPO's configs start from the paper's mechanisms (diversity on, each critic on its
     member's rows, the KL coefficient adapted on the penalty's KL against a constant
-    kl_target, no observation filter), which most unit tests check against their
-    references; a test that needs the defaults passes them."""
+    kl_target, one gradient clip per member, no observation filter), which most unit
+    tests check against their references; a test that needs the defaults passes them."""
     from rllib_depo import DEPOConfig
 
     kw = dict(num_policies=k, train_batch_size=batch, minibatch_size=batch, num_epochs=1)
@@ -164,6 +164,7 @@ def small_depo_config(env="Pendulum-v1", k=3, batch=300, config_cls=None, **trai
             critic_on_shared_batch=False,
             kl_adaptation="penalty",
             kl_target_schedule=None,
+            grad_clip_scope="member",
         )
     kw.update(training)
     return (
