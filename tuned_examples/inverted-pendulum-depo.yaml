@@ -1,10 +1,12 @@
 # A small DEPO example that learns within minutes on a laptop CPU (README's main command).
 # InvertedPendulum-v5, K=5 members with 64x64 networks, 2,000 env steps per iteration,
 # DEPO's defaults otherwise (DEPOConfig()).
-# Measured on 2 CPU cores (README's main command in a fresh venv, 2026-12-16): the Eq. 6
-# ensemble's deterministic evaluation return (max 1000) was 164 / 1000 / 1000 / 1000 after
-# 5 / 10 / 15 / 20 iterations (40k env steps, 400 s, most of it the 4 evaluations: 6
-# policies x 5 episodes each), while the members' training returns after 10 were at most 576.
+# Measured on 2 CPU cores (README's main command in a fresh venv, 2026-12-22, AMD EPYC,
+# DEPOConfig() with separate gradient clips): the Eq. 6 ensemble's deterministic
+# evaluation return (max 1000) was 1000 after 5, 10, 15 and 20 iterations (40k env steps,
+# 247 s, much of it the 4 evaluations: 6 policies x 5 episodes each), while the members'
+# training returns after 10 were at most 460. (2026-12-16, Intel Xeon, the defaults then:
+# 164 / 1000 / 1000 / 1000, 400 s.)
 # tests/test_learning.py checks >= 500 within 30 iterations with these settings.
 # Run: rllib-depo train file tuned_examples/inverted-pendulum-depo.yaml
 inverted-pendulum-depo:
