@@ -1,11 +1,15 @@
 """Baselines configured like a DEPO run: RLlib's PPO with the same networks and settings."""
 
 from ray.rllib.algorithms.ppo import PPOConfig
+from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
+from ray.rllib.connectors.learner import GeneralAdvantageEstimation
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+from ray.rllib.utils.annotations import override
 
 from rllib_depo.depo import DEPOConfig
 from rllib_depo.names import DEFAULT_ACTIVATION, DEFAULT_HIDDENS
 from rllib_depo.observation_filter import install_mean_std_filter
+from rllib_depo.return_scaling import ReturnScalingLearnerMixin
 
 # PPO settings copied from the DEPO config (PPO's own meaning of each is the same).
 # Also what the tuned examples give PPO and IPPO (tuned_examples/generate.py).
@@ -29,6 +33,17 @@ PPO_SETTINGS = (
 )
 
 
+class ReturnScalingPPOTorchLearner(ReturnScalingLearnerMixin, PPOTorchLearner):
+    """RLlib's PPO learner with `ReturnScaling` before its GAE where
+    ``learner_config_dict["return_scaling"]`` is True (``ppo_config_like`` sets both for
+    a DEPO config with ``return_scaling=True``); otherwise RLlib's PPO learner."""
+
+    @override(PPOTorchLearner)
+    def build(self) -> None:
+        super().build()
+        self._insert_return_scaling(GeneralAdvantageEstimation)
+
+
 def depo_own_settings(training: dict) -> dict:
     """The settings of ``training`` (e.g. ``DEFAULT_TRAINING``) that are DEPO's own
     mechanisms: neither a PPO setting (``PPO_SETTINGS``, which PPO and IPPO share) nor
@@ -46,7 +61,9 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
     False), like DEPO's. ``grad_clip`` clips PPO's whole module (actor and critic
     together, as DEPO's ``grad_clip_scope="member"`` does per member). Evaluation is
     deterministic unless ``evaluation_config`` says otherwise, and DEPO's
-    ``observation_filter="MeanStdFilter"`` becomes RLlib's `MeanStdFilter` connector.
+    ``observation_filter="MeanStdFilter"`` becomes RLlib's `MeanStdFilter` connector,
+    and ``return_scaling=True`` PPO's learner with the same reward scaling
+    (`ReturnScalingPPOTorchLearner`).
     """
     model = depo_config.model_config
     ppo = PPOConfig()
@@ -61,6 +78,11 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
         num_gpus_per_learner=depo_config.num_gpus_per_learner,
     )
     ppo.training(**{name: getattr(depo_config, name) for name in PPO_SETTINGS})
+    if depo_config.return_scaling:
+        ppo.learners(
+            learner_class=ReturnScalingPPOTorchLearner,
+            learner_config_dict={"return_scaling": True},
+        )
     ppo.rl_module(
         model_config=DefaultModelConfig(
             fcnet_hiddens=list(model.get("fcnet_hiddens", DEFAULT_HIDDENS)),

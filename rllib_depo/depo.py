@@ -185,6 +185,8 @@ class DEPOConfig(PPOConfig):
         self.use_bootstrap_masks = False
         self.bootstrap_mask_prob = 0.5
         self.use_value_replay = False
+        # Return-based reward scaling (`rllib_depo.return_scaling`; off: the paper's).
+        self.return_scaling = False
         # Learner arithmetic (`.learners(learner_precision=...)`).
         self.learner_precision = "fp32"
         # What an evaluation scores (`.evaluation(evaluation_policies=...)`).
@@ -453,6 +455,7 @@ class DEPOConfig(PPOConfig):
         kl_target_schedule: Optional[List[List[float]]] = NotProvided,
         bounded_diversity: Optional[bool] = NotProvided,
         grad_clip_scope: Optional[str] = NotProvided,
+        return_scaling: Optional[bool] = NotProvided,
         **kwargs,
     ) -> Self:
         """Sets DEPO's training settings (and, through ``**kwargs``, PPO's).
@@ -549,6 +552,15 @@ class DEPOConfig(PPOConfig):
                 returns) shrinks the actor's step. "network" (the default since
                 round 13 of the learning study): member k's actor, critic and DVN
                 are each clipped to ``grad_clip`` on their own.
+            return_scaling: Divide the rewards the learner trains on by the running
+                standard deviation of the discounted return, clipped to +-10 (the
+                MuJoCo practice of baselines' / SB3's ``VecNormalize`` and CleanRL's
+                PPO; `rllib_depo.return_scaling`). Episode returns, evaluation and
+                metrics keep the env's rewards; the statistics are checkpointed
+                with the learner, and ``return_scale`` logs the divisor. Default
+                False (the paper has none); ``ppo_config_like`` gives PPO the same.
+                One learner only (``num_learners`` 0 or 1): each learner would keep
+                its own statistics.
             **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
                 (``DEFAULT_TRAINING``) differ from PPO's: ``kl_coeff`` 0.2
                 (adapted per member on its own step, ``kl_adaptation``, against
@@ -591,6 +603,7 @@ class DEPOConfig(PPOConfig):
             ("kl_target_schedule", kl_target_schedule),
             ("bounded_diversity", bounded_diversity),
             ("grad_clip_scope", grad_clip_scope),
+            ("return_scaling", return_scaling),
         ):
             if value is not NotProvided:
                 setattr(self, name, value)
@@ -746,6 +759,15 @@ class DEPOConfig(PPOConfig):
                 f"grad_clip_scope={self.grad_clip_scope!r} is unknown: use 'member' (one clip over "
                 "a member's actor, critic and DVN, the paper's) or 'network' (each of them clipped "
                 "to grad_clip on its own)."
+            )
+        if not isinstance(self.return_scaling, (bool, np.bool_)):
+            self._value_error(f"return_scaling={self.return_scaling!r} must be True or False.")
+        if self.return_scaling and self.num_learners > 1:
+            self._value_error(
+                f"return_scaling=True with num_learners={self.num_learners}: each learner would "
+                "scale its share of the batch by its own running return statistics, and a "
+                "checkpoint keeps only one learner's. Use num_learners=0 or 1, or turn "
+                "return_scaling off."
             )
         if not isinstance(self.bounded_diversity, (bool, np.bool_)):
             self._value_error(

@@ -17,6 +17,7 @@ from ray.rllib.utils.typing import ModuleID, StateDict
 from rllib_depo.depo_advantages import DEPOAdvantages
 from rllib_depo.env_runner import get_rng_state, set_rng_state
 from rllib_depo.names import FUSION_STATE_KEY, KL_COEFFS_STATE_KEY, RNG_STATE_KEY
+from rllib_depo.return_scaling import ReturnScalingLearnerMixin
 
 
 def kl_target_now(config, timesteps: Dict[str, Any]) -> float:
@@ -31,11 +32,12 @@ def kl_target_now(config, timesteps: Dict[str, Any]) -> float:
     return float(PiecewiseSchedule(schedule, outside_value=schedule[-1][-1]).value(t))
 
 
-class DEPOLearner(PPOLearner):
+class DEPOLearner(ReturnScalingLearnerMixin, PPOLearner):
     """PPO's learner with DEPO's advantage connector and per-member KL coefficients.
 
     The learner connector is PPO's with ``GeneralAdvantageEstimation`` replaced
-    by `DEPOAdvantages` (behaviour-critic GAE, diversity rewards, DVN GAE).
+    by `DEPOAdvantages` (behaviour-critic GAE, diversity rewards, DVN GAE), and
+    with ``return_scaling`` `ReturnScaling` before it.
     One KL coefficient per member (start ``kl_coeff``, 1.0 in Table 7) is adapted
     once per iteration with PPO's rule against ``kl_target`` (PPO's per-module hook,
     `_update_module_kl_coeff`), and checkpointed.
@@ -71,6 +73,7 @@ class DEPOLearner(PPOLearner):
                     ),
                 )
             )
+            self._insert_return_scaling(DEPOAdvantages)
         # Adapted beta of the "extra_loss"/"adaptive_bisector" fusions, and each
         # member's diversity over the last `beta_window` iterations.
         self.depo_betas: Dict[ModuleID, np.ndarray] = LambdaDefaultDict(

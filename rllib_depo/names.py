@@ -35,6 +35,9 @@ MEANS_OUT_OF_BOUNDS = "means_out_of_bounds"
 # Minibatch steps skipped this iteration because a gradient was not finite: per
 # member under member_key(k, ...), summed over members without the prefix.
 SKIPPED_UPDATES = "num_skipped_updates"
+# sqrt(Var[R] + 1e-8), the running std of the discounted return that divided this
+# iteration's rewards (``return_scaling=True`` only; DEPO, IPPO and ppo_config_like's PPO).
+RETURN_SCALE = "return_scale"
 # The adapted beta of the "extra_loss" / "adaptive_bisector" fusions (Fig. 6 ablations).
 BETA = "beta"
 # The per-member statistics the learner logs every iteration (averaged over minibatches).
@@ -134,4 +137,5 @@ KL_COEFFS_STATE_KEY = "depo_kl_coeffs"  # learner: per-member KL coefficients
 FUSION_STATE_KEY = "depo_fusion"  # learner: adaptive fusion beta and its history
 RNG_STATE_KEY = "depo_rng"  # learner and env runner: the process's random generators
 RESUME_STATE_KEY = "depo_resume"  # env runner: RNGs, envs, in-progress episodes
+RETURN_SCALING_STATE_KEY = "depo_return_scaling"  # learner: return statistics (return_scaling)
 REMOTE_RESUME_STATE_KEY = "depo_remote_env_runners"  # algorithm: remote runners' resume states
