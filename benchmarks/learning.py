@@ -313,6 +313,16 @@ def _variants():
     assert v["depo-default-clipnet"][1] == {**PAPER, **DEFAULT_MECHANISMS}, (
         "depo-default-clipnet is no longer DEPOConfig()'s mechanisms"
     )
+    # Round 14 (added 2026-12-22): return-based reward scaling (return_scaling=True,
+    # rllib_depo.return_scaling), the issue's one remedy not built before. Rewards the
+    # learner trains on are divided by the running std of the discounted return (as
+    # baselines' / SB3's VecNormalize and CleanRL's MuJoCo PPO do), so critics regress
+    # returns of order one instead of the hundreds of raw MuJoCo returns; PPO gets the
+    # same (ppo-retscale): a baseline setting is chosen for PPO.
+    v["depo-default-clipnet-retscale"] = (
+        "DEPO",
+        {**v["depo-default-clipnet"][1], "return_scaling": True},
+    )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -332,6 +342,7 @@ def _variants():
         {**default, "kl_target": 0.1, "lr": annealed},
     )
     v["ppo-lranneal"] = ("PPO", {**PPO_BASE, "lr": annealed})
+    v["ppo-retscale"] = ("PPO", {**PPO_BASE, "return_scaling": True})
     v["ippo"] = ("IPPO", dict(PPO_BASE))
     return v
 
@@ -448,6 +459,9 @@ PHASES = {
             "depo-default-k3",
             # Added 2026-12-22 (round 13): the default with separate clips (see _variants).
             "depo-default-clipnet",
+            # Added 2026-12-22 (round 14): return scaling on the default and on PPO.
+            "depo-default-clipnet-retscale",
+            "ppo-retscale",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
