@@ -148,7 +148,9 @@ class ReturnScaling(ConnectorV2):
         for episode_id, n, terminated in chunks:
             rows = slice(start, start + n)
             real = mask[rows]
-            returns = discounted_returns(r[rows][real], self.gamma, self.returns.get(episode_id, 0.0))
+            returns = discounted_returns(
+                r[rows][real], self.gamma, self.returns.get(episode_id, 0.0)
+            )
             values.append(returns)
             if not terminated and returns.size:
                 carried[episode_id] = float(returns[-1])

@@ -72,7 +72,9 @@ def test_scaled_rewards_are_clipped_and_a_wrong_row_count_is_refused():
     piece = ReturnScaling(gamma=0.9)
     piece.var = 1e-4  # a return std of 0.01
     piece.count = 1e9  # so that this batch barely moves it
-    out = piece.scale_rewards(np.array([1.0, -1.0, 0.0]), np.array([1, 1, 0], bool), [("a", 3, True)])
+    out = piece.scale_rewards(
+        np.array([1.0, -1.0, 0.0]), np.array([1, 1, 0], bool), [("a", 3, True)]
+    )
     np.testing.assert_allclose(out, [REWARD_CLIP, -REWARD_CLIP, 0.0])
     with pytest.raises(ValueError, match="3 reward rows but its episode chunks 4"):
         piece.scale_rewards(np.zeros(3), np.ones(3, bool), [("a", 4, True)])
