@@ -97,16 +97,7 @@ class ReturnScaling(ConnectorV2):
         return float(np.sqrt(self.var + EPSILON))
 
     @override(ConnectorV2)
-    def __call__(
-        self,
-        *,
-        rl_module,
-        batch: Dict[str, Any],
-        episodes: List[Any],
-        explore: Optional[bool] = None,
-        shared_data: Optional[dict] = None,
-        **kwargs,
-    ) -> Any:
+    def __call__(self, *, rl_module, batch: Dict[str, Any], episodes: List[Any], **kwargs) -> Any:
         if DEFAULT_MODULE_ID not in batch:
             return batch
         columns = batch[DEFAULT_MODULE_ID]
