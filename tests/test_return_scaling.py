@@ -19,7 +19,7 @@ from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 
-from rllib_depo import DEPO, DEPOConfig, ppo_config_like
+from rllib_depo import DEPO, DEPOConfig, IPPOConfig, ppo_config_like
 from rllib_depo.baselines import ReturnScalingPPOTorchLearner
 from rllib_depo.depo_advantages import DEPOAdvantages
 from rllib_depo.names import RETURN_SCALE, RETURN_SCALING_STATE_KEY
@@ -117,6 +117,13 @@ def test_depo_learner_trains_on_scaled_rewards_and_the_episodes_keep_the_envs():
     assert state[RETURN_SCALING_STATE_KEY]["var"] == piece.var
     learner2.set_state(state)
     assert learner2._return_scaling_piece().get_state() == piece.get_state()
+
+
+def test_ippo_scales_its_members_rewards_the_same_way():
+    cfg = small_depo_config(env=ENV, k=2, batch=400, config_cls=IPPOConfig, return_scaling=True)
+    learner = cfg.build_learner(env=gym.make(ENV))
+    pieces = [type(p) for p in learner._learner_connector.connectors]
+    assert pieces.index(ReturnScaling) == pieces.index(DEPOAdvantages) - 1
 
 
 def test_without_return_scaling_the_learners_are_unchanged():
