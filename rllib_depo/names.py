@@ -40,6 +40,12 @@ SKIPPED_UPDATES = "num_skipped_updates"
 RETURN_SCALE = "return_scale"
 # The adapted beta of the "extra_loss" / "adaptive_bisector" fusions (Fig. 6 ablations).
 BETA = "beta"
+# Member k's global gradient norm before clipping: its actor's (the Eq. 20 fused
+# gradient with diversity), its critic's and its DVN's, each on its own whatever
+# ``grad_clip_scope`` clips (mean over the iteration's minibatches).
+ACTOR_GRAD_NORM = "actor_grad_norm"
+CRITIC_GRAD_NORM = "critic_grad_norm"
+DVN_GRAD_NORM = "dvn_grad_norm"
 # The per-member statistics the learner logs every iteration (averaged over minibatches).
 LEARNER_METRICS = (
     TASK_LOSS,
@@ -52,10 +58,21 @@ LEARNER_METRICS = (
     MEMBER_SPREAD,
     MEANS_OUT_OF_BOUNDS,
     OBJECTIVE_SIMILARITY,
+    ACTOR_GRAD_NORM,
+    CRITIC_GRAD_NORM,
+    DVN_GRAD_NORM,
 )
 MEMBER_LEARNER_METRICS = LEARNER_METRICS + (KL_COEFF,)
 # What only the diversity regularisation computes (absent without it, or without the DVN).
-DIVERSITY_METRICS = (DIVERSITY_LOSS, DVN_LOSS, DIVERSITY_REWARD_MEAN, OBJECTIVE_SIMILARITY)
+DIVERSITY_METRICS = (
+    DIVERSITY_LOSS,
+    DVN_LOSS,
+    DIVERSITY_REWARD_MEAN,
+    OBJECTIVE_SIMILARITY,
+    DVN_GRAD_NORM,
+)
+# What only the DVN computes (absent with use_dvn=False).
+DVN_METRICS = (DVN_LOSS, DVN_GRAD_NORM)
 # result["env_runners"][member_key(k, ...)]
 EPISODE_RETURN_MEAN = "episode_return_mean"
 NUM_ENV_STEPS_SAMPLED_MEMBER = "num_env_steps_sampled"

@@ -258,9 +258,15 @@ def test_without_diversity_only_the_task_gradient_trains_the_actor():
     [
         (
             dict(use_diversity=False),
-            {"diversity_loss", "dvn_loss", "diversity_reward_mean", "objective_similarity"},
+            {
+                "diversity_loss",
+                "dvn_loss",
+                "diversity_reward_mean",
+                "objective_similarity",
+                "dvn_grad_norm",
+            },
         ),
-        (dict(use_dvn=False), {"dvn_loss"}),
+        (dict(use_dvn=False), {"dvn_loss", "dvn_grad_norm"}),
         (dict(), set()),
     ],
 )
@@ -279,6 +285,9 @@ def test_metrics_a_run_does_not_compute_are_not_logged(training, absent):
         "dvn_loss",
         "diversity_reward_mean",
         "objective_similarity",
+        "actor_grad_norm",
+        "critic_grad_norm",
+        "dvn_grad_norm",
     }
     for name in per_member:
         for k in range(K):

@@ -49,7 +49,13 @@ def finite(x):
     return isinstance(x, (int, float, np.floating, np.integer)) and math.isfinite(float(x))
 
 
-DIVERSITY_ONLY = {"diversity_loss", "dvn_loss", "diversity_reward_mean", "objective_similarity"}
+DIVERSITY_ONLY = {
+    "diversity_loss",
+    "dvn_loss",
+    "diversity_reward_mean",
+    "objective_similarity",
+    "dvn_grad_norm",
+}
 
 
 def check_result(result, k=K, evaluated=False, diversity=True):

@@ -19,7 +19,10 @@ from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
 from rllib_depo import DEPOConfig, IPPOConfig, ppo_config_like
 from rllib_depo.depo_learner import kl_target_now
 from rllib_depo.names import (
+    ACTOR_GRAD_NORM,
+    CRITIC_GRAD_NORM,
     DIV_REWARDS,
+    DVN_GRAD_NORM,
     KL,
     KL_TARGET,
     MEANS_OUT_OF_BOUNDS,
@@ -418,7 +421,9 @@ def test_exploring_bounded_ensemble_averages_clipped_member_samples():
 # ---- grad_clip_scope -----------------------------------------------------------
 
 
-def _gradients(scope, grad_clip, episodes=None):
+def _gradients(scope, grad_clip, episodes=None, logged=None):
+    """Each network's (K, n) gradient after `postprocess_gradients`; ``logged`` (a dict)
+    receives the pre-clip norms the learner logs for the iteration."""
     cfg, learner, _, sampled = build(grad_clip=grad_clip, grad_clip_scope=scope)
     episodes = episodes or sampled
     batch = connector_batch(learner, episodes)
@@ -429,6 +434,13 @@ def _gradients(scope, grad_clip, episodes=None):
         module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=fwd
     )
     grads = learner.postprocess_gradients(learner.compute_gradients({DEFAULT_MODULE_ID: loss}))
+    if logged is not None:
+        logged.update(
+            {
+                k: v.double().numpy()
+                for k, v in learner._depo_iteration[DEFAULT_MODULE_ID].sums.items()
+            }
+        )
     nets = {
         "actor": list(module.actor.parameters()) + [module.log_std],
         "critic": list(module.critic.parameters()),
@@ -456,6 +468,21 @@ def test_gradient_clipping_scope_against_norms_of_the_unclipped_gradients(scope)
     if scope == "network":
         for name in raw:
             np.testing.assert_allclose(np.linalg.norm(clipped[name], axis=1), clip, rtol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "scope, grad_clip", [("member", 1e-3), ("network", 1e-3), ("network", None)]
+)
+def test_logged_gradient_norms_are_each_networks_before_clipping(scope, grad_clip):
+    raw, episodes = _gradients("network", None)  # unclipped: the reference
+    logged = {}
+    _gradients(scope, grad_clip, episodes, logged=logged)
+    for name, key in (
+        ("actor", ACTOR_GRAD_NORM),
+        ("critic", CRITIC_GRAD_NORM),
+        ("dvn", DVN_GRAD_NORM),
+    ):
+        np.testing.assert_allclose(logged[key], np.linalg.norm(raw[name], axis=1), rtol=1e-5)
 
 
 def test_default_clip_scope_is_per_network_and_ippo_and_paper_clip_per_member():

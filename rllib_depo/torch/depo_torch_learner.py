@@ -38,15 +38,19 @@ from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 from rllib_depo import objectives
 from rllib_depo.depo_learner import DEPOLearner, kl_target_now
 from rllib_depo.names import (
+    ACTOR_GRAD_NORM,
     BETA,
     BOOTSTRAP_MASK,
+    CRITIC_GRAD_NORM,
     DIV_ADVANTAGES,
     DIV_REWARDS,
     DIV_VALUE_TARGETS,
     DIVERSITY_LOSS,
     DIVERSITY_METRICS,
     DIVERSITY_REWARD_MEAN,
+    DVN_GRAD_NORM,
     DVN_LOSS,
+    DVN_METRICS,
     DVN_VALUES,
     KL,
     KL_COEFF,
@@ -559,24 +563,35 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
         critic and DVN each to ``grad_clip``.
         """
         config = config or self.config.get_config_for_module(module_id)
-        if config.grad_clip is None:
-            return module_gradients_dict
         module = self.module[module_id].unwrapped()
         nets = [
             [self.get_param_ref(p) for p in net if self.get_param_ref(p) in module_gradients_dict]
             for net in self._param_groups(module, config)
         ]
-        nets = [refs for refs in nets if refs]
         K = module.num_policies
 
         def sq_norms(refs):  # (K,) squared norms of each member's slice
             return sum(module_gradients_dict[r].reshape(K, -1).pow(2).sum(dim=1) for r in refs)
 
+        # Each network's norm before clipping, whatever the scope (diagnostics).
+        squares = [sq_norms(refs) if refs else None for refs in nets]
+        self._depo_iteration.setdefault(module_id, _Iteration()).add(
+            {
+                name: sq.sqrt()
+                for name, sq in zip((ACTOR_GRAD_NORM, CRITIC_GRAD_NORM, DVN_GRAD_NORM), squares)
+                if sq is not None
+            }
+        )
+        if config.grad_clip is None:
+            return module_gradients_dict
+        squares = [sq for sq in squares if sq is not None]
+        nets = [refs for refs in nets if refs]
         if config.grad_clip_scope == "member":
             nets = [[r for refs in nets for r in refs]]
+            squares = [sum(squares)]
         out = dict(module_gradients_dict)
-        for refs in nets:
-            factor = self._clip_factor(sq_norms(refs).sqrt(), config.grad_clip)  # (K, 1)
+        for refs, sq in zip(nets, squares):
+            factor = self._clip_factor(sq.sqrt(), config.grad_clip)  # (K, 1)
             for r in refs:
                 g = module_gradients_dict[r]
                 out[r] = g * factor.reshape((K,) + (1,) * (g.dim() - 1))
@@ -639,7 +654,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                 if not config.use_diversity
                 else set()
                 if config.use_dvn
-                else {DVN_LOSS}
+                else set(DVN_METRICS)
             )
             for name in (*LEARNER_METRICS, STEP_KL):
                 if name in unmeasured or name not in values:
