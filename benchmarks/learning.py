@@ -1045,6 +1045,8 @@ CURVE_KEYS = {
     "diversity": "learners/default_policy/diversity_reward_mean",
     "similarity": "learners/default_policy/objective_similarity",
     "out_of_bounds": "learners/default_policy/means_out_of_bounds",
+    # return_scaling's divisor (round 14's variants; None elsewhere)
+    "return_scale": "learners/default_policy/return_scale",
     "eval_ensemble": "evaluation/ensemble/episode_return_mean",
     "eval_policy": "evaluation/env_runners/episode_return_mean",
 }
