@@ -1503,7 +1503,8 @@ def _snapshot_results(curve: dict) -> list:
     for i in range(len(curve["steps"])):
         r = {}
         for name, key in CURVE_KEYS.items():
-            value = curve[name][i]
+            # Curves committed before a key was added lack it (e.g. return_scale).
+            value = curve[name][i] if name in curve else None
             if name.startswith("eval_") or value is None:
                 continue
             *parents, leaf = key.split("/")
