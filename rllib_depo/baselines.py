@@ -34,9 +34,9 @@ PPO_SETTINGS = (
 
 
 class ReturnScalingPPOTorchLearner(ReturnScalingLearnerMixin, PPOTorchLearner):
-    """RLlib's PPO learner with `ReturnScaling` before its GAE where
-    ``learner_config_dict["return_scaling"]`` is True (``ppo_config_like`` sets both for
-    a DEPO config with ``return_scaling=True``); otherwise RLlib's PPO learner."""
+    """RLlib's PPO learner with `ReturnScaling` before its GAE: what ``ppo_config_like``
+    gives PPO for a DEPO config with ``return_scaling=True`` (``.learners(learner_class=
+    ReturnScalingPPOTorchLearner)`` on any PPOConfig)."""
 
     @override(PPOTorchLearner)
     def build(self) -> None:
@@ -79,10 +79,7 @@ def ppo_config_like(depo_config: DEPOConfig) -> PPOConfig:
     )
     ppo.training(**{name: getattr(depo_config, name) for name in PPO_SETTINGS})
     if depo_config.return_scaling:
-        ppo.learners(
-            learner_class=ReturnScalingPPOTorchLearner,
-            learner_config_dict={"return_scaling": True},
-        )
+        ppo.learners(learner_class=ReturnScalingPPOTorchLearner)
     ppo.rl_module(
         model_config=DefaultModelConfig(
             fcnet_hiddens=list(model.get("fcnet_hiddens", DEFAULT_HIDDENS)),

@@ -73,7 +73,8 @@ class DEPOLearner(ReturnScalingLearnerMixin, PPOLearner):
                     ),
                 )
             )
-            self._insert_return_scaling(DEPOAdvantages)
+            if self.config.return_scaling:
+                self._insert_return_scaling(DEPOAdvantages)
         # Adapted beta of the "extra_loss"/"adaptive_bisector" fusions, and each
         # member's diversity over the last `beta_window` iterations.
         self.depo_betas: Dict[ModuleID, np.ndarray] = LambdaDefaultDict(

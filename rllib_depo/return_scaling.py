@@ -176,22 +176,14 @@ class ReturnScaling(ConnectorV2):
 
 
 class ReturnScalingLearnerMixin:
-    """A learner whose advantages piece ``before`` is preceded by `ReturnScaling` where
-    ``return_scaling`` is on; its statistics are checkpointed with the learner, and the
-    current scale is logged as ``return_scale``. For DEPO's learner and for PPO's
-    (`rllib_depo.baselines.ReturnScalingPPOTorchLearner`)."""
-
-    def _return_scaling_enabled(self) -> bool:
-        config = self.config
-        return bool(
-            getattr(config, "return_scaling", False)
-            or config.learner_config_dict.get("return_scaling", False)
-        )
+    """A learner that can put `ReturnScaling` before its advantages piece; the piece's
+    statistics are checkpointed with the learner, and the current scale is logged as
+    ``return_scale``. For DEPO's learner (where ``return_scaling`` is on) and for PPO's
+    (`rllib_depo.baselines.ReturnScalingPPOTorchLearner`, always)."""
 
     def _insert_return_scaling(self, before) -> None:
-        if self._learner_connector is None or not self._return_scaling_enabled():
-            return
-        self._learner_connector.insert_before(before, ReturnScaling(gamma=self.config.gamma))
+        if self._learner_connector is not None:
+            self._learner_connector.insert_before(before, ReturnScaling(gamma=self.config.gamma))
 
     def _return_scaling_piece(self) -> Optional[ReturnScaling]:
         if self._learner_connector is None:
