@@ -61,5 +61,9 @@ def log_member_steps(*, env_runner, metrics_logger, samples, **kwargs):
             )
     for k, n in enumerate(steps):
         metrics_logger.log_value(
-            member_key(k, NUM_ENV_STEPS_SAMPLED_MEMBER), n, reduce="sum", clear_on_reduce=True
+            # "sum" is this iteration's sum in RLlib 2.61 (its reduce clears the values);
+            # the deprecated clear_on_reduce=True said the same and logged a warning per call.
+            member_key(k, NUM_ENV_STEPS_SAMPLED_MEMBER),
+            n,
+            reduce="sum",
         )
