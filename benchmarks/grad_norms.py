@@ -41,6 +41,9 @@ def main(argv=None) -> int:
         p.error(f"--variant {args.variant} is PPO, which logs no per-member norms; pick a DEPO one")
 
     import ray
+    from ray.rllib.core import DEFAULT_MODULE_ID
+
+    from rllib_depo.names import ACTOR_GRAD_NORM, CRITIC_GRAD_NORM
 
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
     config = learning.make_config(args.env, args.variant, None).debugging(seed=args.seed)
@@ -49,12 +52,12 @@ def main(argv=None) -> int:
     rows = []
     for _ in range(args.iterations):
         result = algo.train()
-        learner = result["learners"]["default_policy"]
+        learner = result["learners"][DEFAULT_MODULE_ID]
         rows.append(
             [
                 result["training_iteration"],
-                member_mean(learner, "critic_grad_norm"),
-                member_mean(learner, "actor_grad_norm"),
+                member_mean(learner, CRITIC_GRAD_NORM),
+                member_mean(learner, ACTOR_GRAD_NORM),
             ]
         )
         print("iteration %d: critic %.2f, actor %.3f" % tuple(rows[-1]), flush=True)
