@@ -187,6 +187,8 @@ class DEPOConfig(PPOConfig):
         self.use_value_replay = False
         # Return-based reward scaling (`rllib_depo.return_scaling`; off: the paper's).
         self.return_scaling = False
+        # Env copies the Eq. 6 ensemble drives in training, per K member copies (0: the paper's).
+        self.num_ensemble_envs = 0
         # Learner arithmetic (`.learners(learner_precision=...)`).
         self.learner_precision = "fp32"
         # What an evaluation scores (`.evaluation(evaluation_policies=...)`).
@@ -257,7 +259,8 @@ class DEPOConfig(PPOConfig):
 
     @property
     def num_envs_per_env_runner(self):
-        """Env copies per env runner: K (one per member) unless set explicitly.
+        """Env copies per env runner: K + ``num_ensemble_envs`` (one per member, plus the
+        ensemble's) unless set explicitly.
 
         Resolved whenever it is read, so it follows ``num_policies`` however K is
         set: ``.training(num_policies=...)``, a dict config, or a Tune search
@@ -269,7 +272,9 @@ class DEPOConfig(PPOConfig):
         if user is not None:
             return user
         k = self.__dict__.get("num_policies")
-        return k if isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 else 1
+        k = k if isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 else 1
+        e = self.__dict__.get("num_ensemble_envs", 0)
+        return k + (e if isinstance(e, (int, np.integer)) and not isinstance(e, bool) and e > 0 else 0)
 
     @num_envs_per_env_runner.setter
     def num_envs_per_env_runner(self, value) -> None:
@@ -456,6 +461,7 @@ class DEPOConfig(PPOConfig):
         bounded_diversity: Optional[bool] = NotProvided,
         grad_clip_scope: Optional[str] = NotProvided,
         return_scaling: Optional[bool] = NotProvided,
+        num_ensemble_envs: Optional[int] = NotProvided,
         **kwargs,
     ) -> Self:
         """Sets DEPO's training settings (and, through ``**kwargs``, PPO's).
@@ -561,6 +567,18 @@ class DEPOConfig(PPOConfig):
                 False (the paper has none); ``ppo_config_like`` gives PPO the same.
                 One learner only (``num_learners`` 0 or 1): each learner would keep
                 its own statistics.
+            num_ensemble_envs: Env copies that the Eq. 6 ensemble drives in
+                training, for every K env copies the members drive (default 0, the
+                paper's: members only). Sub-env j of an env runner is driven by
+                member ``j mod (K + E)`` where that is below K, else by the ensemble:
+                the Gaussian around the average of the members' (executed, with
+                ``bounded_diversity``) means, with the members' geometric-mean std.
+                Its rows join the shared batch like a member's: every member trains
+                on them with the ratio pi_k / pi_ensemble (Eqs. 9-10), their
+                advantages use the mean of the K critics, and they train no critic
+                unless ``critic_on_shared_batch``. Members then learn on the states
+                the deployed average visits. Needs ``use_data_sharing``; unless set,
+                ``num_envs_per_env_runner`` becomes K + E. Not in the paper.
             **kwargs: PPO and AlgorithmConfig training settings. DEPO's defaults
                 (``DEFAULT_TRAINING``) differ from PPO's: ``kl_coeff`` 0.2
                 (adapted per member on its own step, ``kl_adaptation``, against
@@ -604,6 +622,7 @@ class DEPOConfig(PPOConfig):
             ("bounded_diversity", bounded_diversity),
             ("grad_clip_scope", grad_clip_scope),
             ("return_scaling", return_scaling),
+            ("num_ensemble_envs", num_ensemble_envs),
         ):
             if value is not NotProvided:
                 setattr(self, name, value)
@@ -616,6 +635,7 @@ class DEPOConfig(PPOConfig):
             "num_policies": self.num_policies,
             "aggregation": self.aggregation,
             "bounded_diversity": self.bounded_diversity,
+            "num_ensemble_envs": self.num_ensemble_envs,
             # The DVN's values enter the loss only with both (Eq. 19's advantages).
             "train_dvn": bool(self.use_diversity and self.use_dvn),
             "normalize_actions": self.normalize_actions,
@@ -711,14 +731,31 @@ class DEPOConfig(PPOConfig):
                 f"model_config num_policies={user_k} disagrees with num_policies={k}. Set the "
                 "ensemble size with `.training(num_policies=...)` only."
             )
+        e = self.num_ensemble_envs
+        if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 0:
+            self._value_error(
+                f"num_ensemble_envs={e!r} is invalid: it counts the env copies the Eq. 6 "
+                "ensemble drives in training for every K member copies. Set "
+                "`.training(num_ensemble_envs=E)` with an integer E >= 0 (0: members only)."
+            )
+        if e > 0 and not self.use_data_sharing:
+            self._value_error(
+                f"num_ensemble_envs={e} with use_data_sharing=False: the ensemble's rows would "
+                "train no member (each member trains on its own rows only). Turn "
+                "use_data_sharing on, or set num_ensemble_envs=0."
+            )
         if not self.in_evaluation:
             n_envs = self.num_envs_per_env_runner
-            if n_envs % k != 0:
+            if n_envs % (k + e) != 0:
+                drivers = f"member j mod {k}" if e == 0 else (
+                    f"member j mod {k + e} where that is below {k}, else the ensemble"
+                )
                 self._value_error(
-                    f"num_envs_per_env_runner={n_envs} is not a multiple of num_policies={k}: "
-                    f"sub-env j is driven by member j mod {k}, so with {n_envs} envs per "
-                    "env runner some members would get fewer env copies than others. Set "
-                    f"`.env_runners(num_envs_per_env_runner={k})` or another multiple of {k}."
+                    f"num_envs_per_env_runner={n_envs} is not a multiple of num_policies + "
+                    f"num_ensemble_envs = {k + e}: sub-env j is driven by {drivers}, so with "
+                    f"{n_envs} envs per env runner some members would get fewer env copies "
+                    f"than others. Set `.env_runners(num_envs_per_env_runner={k + e})` or "
+                    f"another multiple of {k + e}."
                 )
             tbs = self.train_batch_size_per_learner or self.train_batch_size
             if isinstance(tbs, int) and tbs < k:
@@ -727,10 +764,11 @@ class DEPOConfig(PPOConfig):
                     "collect at least one step (n = N/K). Increase train_batch_size."
                 )
             rfl = self.rollout_fragment_length
-            if isinstance(rfl, int) and isinstance(tbs, int) and tbs < k * rfl:
+            if isinstance(rfl, int) and isinstance(tbs, int) and tbs < (k + e) * rfl:
                 self._value_error(
-                    f"train batch {tbs} is smaller than num_policies ({k}) x "
-                    f"rollout_fragment_length ({rfl}) = {k * rfl}: one sample round of the "
+                    f"train batch {tbs} is smaller than (num_policies + num_ensemble_envs) "
+                    f"({k + e}) x rollout_fragment_length ({rfl}) = {(k + e) * rfl}: one "
+                    "sample round of the "
                     "members' env copies would already overshoot it. Use "
                     "rollout_fragment_length='auto' or a larger train_batch_size."
                 )

@@ -195,9 +195,10 @@ class DEPOAdvantages(ConnectorV2):
             (mask[:, None] & own) if not self.use_data_sharing else mask[:, None].expand(-1, k)
         )
 
-        # Task advantages with the behaviour critic (Eq. 10's A_{pi_i}).
+        # Task advantages with the behaviour critic (Eq. 10's A_{pi_i}); on the rows
+        # the Eq. 6 ensemble collected (num_ensemble_envs), the mean of all critics.
         critic_values = module.critic_values(obs)  # (K, N)
-        behaviour_values = critic_values[member, rows]
+        behaviour_values = objectives.behaviour_values(critic_values, member)
         adv = objectives.gae(
             rewards, behaviour_values, terminateds, truncateds, self.gamma, self.lambda_
         )

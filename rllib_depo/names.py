@@ -84,6 +84,13 @@ def member_key(k: int, name: str) -> str:
     return f"member_{k}/{name}"
 
 
+def behaviour_key(i: int, num_policies: int, name: str) -> str:
+    """The key of a training-sampling metric of behaviour policy ``i``: member i's
+    (`member_key`) for ``i < K``, ``ensemble/{name}`` for the Eq. 6 ensemble (i = K,
+    ``num_ensemble_envs``)."""
+    return member_key(i, name) if i < num_policies else f"{ENSEMBLE_EVAL}/{name}"
+
+
 def member_name(k: int) -> str:
     """``member_{k}``: member k's entry in evaluation results."""
     return f"member_{k}"

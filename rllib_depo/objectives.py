@@ -265,3 +265,14 @@ def adapt_beta(
     ``[low, high]``."""
     moved = torch.where(diversity < running_mean, beta + step, beta - step)
     return moved.clamp(low, high)
+
+
+def behaviour_values(values: torch.Tensor, member: torch.Tensor) -> torch.Tensor:
+    """``(K, B)`` critic values and ``(B,)`` behaviour indices -> ``(B,)`` values.
+
+    Eq. 10's ``v_{pi_i}(s)``: the critic of the member i that collected the row. On
+    rows the Eq. 6 ensemble collected (index K, ``num_ensemble_envs``; not in the
+    paper) the mean of all K critics.
+    """
+    values = torch.cat([values, values.mean(dim=0, keepdim=True)], dim=0)
+    return values[member, torch.arange(values.shape[1], device=values.device)]

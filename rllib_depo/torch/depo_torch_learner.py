@@ -162,10 +162,11 @@ def own_rows_index(member: torch.Tensor, num_policies: int):
     """``(B,)`` behaviour-member ids to a padded ``(K, M)`` row index and validity mask.
 
     Row ``idx[k, j]`` is the j-th row collected by member k; ``valid[k, j]`` is
-    false on padding. Lets critic k run only on its own rows, batched over K.
+    false on padding. Lets critic k run only on its own rows, batched over K. Rows
+    of the Eq. 6 ensemble (index K, sorted last) belong to no member.
     """
     order = torch.argsort(member, stable=True)
-    counts = torch.bincount(member, minlength=num_policies)
+    counts = torch.bincount(member, minlength=num_policies)[:num_policies]
     width = max(int(counts.max().item()), 1)
     starts = torch.cumsum(counts, 0) - counts
     pos = torch.arange(width, device=member.device)

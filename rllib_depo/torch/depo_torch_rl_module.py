@@ -7,7 +7,11 @@ Acting (see `policy_mode`; the deployed default is model_config ``aggregation``)
 - ``None`` (training, the default for exploration): row j of a batch, i.e.
   vector sub-env j of an env runner, is driven by member ``j mod K`` alone, so
   every member explores its own env copies (Sec. 3.2). The behaviour member's
-  index is returned as the extra column ``MEMBER_INDEX_COLUMN``.
+  index is returned as the extra column ``MEMBER_INDEX_COLUMN``. With
+  model_config ``num_ensemble_envs`` E > 0, row j goes to ``j mod (K + E)``
+  where that is below K, and the other E rows of every K + E are driven by the
+  Eq. 6 ensemble, index K (`behaviour_member`): the Gaussian around the average
+  of the (executed) means with the members' geometric-mean std.
 - ``"ensemble"`` (the default for inference): Eq. 6, the average of the
   members' actions. Exploring, that average of K independent Gaussian samples is
   itself the Gaussian ``N(mean_k mu_k, sum_k sigma_k^2 / K^2)``; deterministic,
@@ -64,6 +68,16 @@ def action_bounds(action_space: gym.spaces.Box, normalize_actions: bool):
     return low, high
 
 
+def behaviour_member(j, num_policies: int, num_ensemble_envs: int = 0):
+    """Row (or sub-env) ``j`` -> the index of the policy that drives it in training.
+
+    ``j mod (K + E)`` where that is below K (member ``j mod (K + E)``), else K: the
+    Eq. 6 ensemble. With E = 0 this is member ``j mod K``. ``j``: an int or a tensor.
+    """
+    pos = j % (num_policies + num_ensemble_envs)
+    return pos.clamp(max=num_policies) if torch.is_tensor(pos) else min(int(pos), num_policies)
+
+
 class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
     """K heterogeneous Gaussian policies with their own critics and DVNs.
 
@@ -118,6 +132,10 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         # Whether forward_train runs the DVNs (False where the loss has no use for
         # them: use_diversity or use_dvn off). They exist either way (same state).
         self.train_dvn = bool(cfg.get("train_dvn", True))
+        # Env copies the Eq. 6 ensemble drives in training, per K member copies.
+        self.num_ensemble_envs = int(cfg.get("num_ensemble_envs", 0))
+        if self.num_ensemble_envs < 0:
+            raise ValueError(f"num_ensemble_envs={self.num_ensemble_envs} must be >= 0.")
         self.aggregation = cfg.get("aggregation", "average")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation={self.aggregation!r} is not one of {AGGREGATIONS}.")
@@ -174,18 +192,40 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         return self.dvn(obs.float()).squeeze(-1)
 
     def _routing(self, b: int, device) -> torch.Tensor:
-        """Row j -> member j mod K (cached per batch size: called every env step)."""
+        """Row j -> `behaviour_member` (cached per batch size: called every env step)."""
         key = (b, str(device))
         cache = self.__dict__.setdefault("_routing_cache", {})
         if key not in cache:
-            cache[key] = torch.arange(b, device=device) % self.num_policies
+            cache[key] = behaviour_member(
+                torch.arange(b, device=device), self.num_policies, self.num_ensemble_envs
+            )
         return cache[key]
+
+    def _ensemble_behaviour(self, means: torch.Tensor):
+        """``(K, B, A)`` means -> the training ensemble's ``(B, A)`` mean and log-std.
+
+        The mean is Eq. 6's average of the executed means (what the ensemble acts
+        deterministically); the std is the members' geometric mean (the mean of their
+        log-stds), so the ensemble explores as much as a member does and the ratios
+        pi_k / pi_ensemble on its rows are near 1 while members agree.
+        """
+        mean = objectives.ensemble_average(self.executed(means))
+        return mean, self.log_std.mean(dim=0).expand_as(mean)
 
     def _act(self, obs: torch.Tensor, mode, explore: bool = False) -> Dict[str, torch.Tensor]:
         obs = obs.float()
         b = obs.shape[0]
         k = self.num_policies
-        if mode is None:
+        if mode is None and self.num_ensemble_envs > 0:
+            member = self._routing(b, obs.device)
+            rows = torch.arange(b, device=obs.device)
+            means = self.actor(obs)
+            own = member < k
+            ens_mean, ens_log_std = self._ensemble_behaviour(means)
+            member_rows = member.clamp(max=k - 1)
+            mean = torch.where(own[:, None], means[member_rows, rows], ens_mean)
+            log_std = torch.where(own[:, None], self.log_std[member_rows], ens_log_std)
+        elif mode is None:
             member = self._routing(b, obs.device)
             if b % k == 0:
                 # Rows j, j+K, j+2K, ... belong to member j: one slice per member.
@@ -270,11 +310,12 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
         self, batch: Dict[str, Any], embeddings: Optional[Any] = None
     ) -> torch.Tensor:
         """Behaviour-critic values: row i valued by the critic of the member that
-        collected it (``MEMBER_INDEX_COLUMN``); without that column, the mean of
-        all critics."""
+        collected it (``MEMBER_INDEX_COLUMN``); rows the ensemble collected (index K)
+        and, without that column, every row get the mean of all critics."""
         values = self.critic_values(batch[Columns.OBS])
         member = batch.get(MEMBER_INDEX_COLUMN)
         if member is None:
             return values.mean(dim=0)
         member = torch.as_tensor(member, device=values.device).long()
-        return values[member, torch.arange(values.shape[1], device=values.device)]
+        return objectives.behaviour_values(values, member)
+
