@@ -323,6 +323,18 @@ def _variants():
         "DEPO",
         {**v["depo-default-clipnet"][1], "return_scaling": True},
     )
+    # Round 15 (added 2026-12-22): the ensemble acts in training (num_ensemble_envs=1).
+    # Every round so far left the Eq. 6 average at or below its best member; where
+    # members differ it falls where its best member walks (round 14's Walker2d seed 2),
+    # on states no member's own rollouts visit. The default with a sixth env copy
+    # driven by the ensemble (the Gaussian around the average mean, the members'
+    # geometric-mean std): every member trains on those rows too (the shared batch,
+    # ratio pi_k / pi_ensemble), each member's own rows drop from 1/5 to 1/6 of the
+    # batch, and the env steps are the same 1M (2004 per iteration: 6 x 334).
+    v["depo-default-clipnet-ensenv"] = (
+        "DEPO",
+        {**v["depo-default-clipnet"][1], "num_ensemble_envs": 1},
+    )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -462,6 +474,9 @@ PHASES = {
             # Added 2026-12-22 (round 14): return scaling on the default and on PPO.
             "depo-default-clipnet-retscale",
             "ppo-retscale",
+            # Added 2026-12-22 (round 15): the Eq. 6 ensemble drives one env copy in
+            # training (see _variants).
+            "depo-default-clipnet-ensenv",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
@@ -498,13 +513,17 @@ def make_config(env: str, variant: str, eval_every):
     settings = dict(settings)
     obs_filter = settings.pop("observation_filter", "NoFilter")
     precision = settings.pop("learner_precision", "fp32")
-    # K members, one env copy each (PPO and IPPO keep NUM_POLICIES env copies).
+    # K members, one env copy each, plus the ensemble's (PPO and IPPO keep NUM_POLICIES
+    # env copies).
     k = settings.pop("num_policies", NUM_POLICIES)
+    n_envs = k + settings.get("num_ensemble_envs", 0)
     cls = IPPOConfig if algo == "IPPO" else DEPOConfig
     config = (
         cls()
         .environment(f"{env}-v5")
-        .env_runners(num_env_runners=0, num_envs_per_env_runner=k, observation_filter=obs_filter)
+        .env_runners(
+            num_env_runners=0, num_envs_per_env_runner=n_envs, observation_filter=obs_filter
+        )
         .training(num_policies=k, **{**BASE, **settings})
         .learners(learner_precision=precision)
         .rl_module(model_config=dict(MODEL))
