@@ -274,7 +274,9 @@ class DEPOConfig(PPOConfig):
         k = self.__dict__.get("num_policies")
         k = k if isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 else 1
         e = self.__dict__.get("num_ensemble_envs", 0)
-        return k + (e if isinstance(e, (int, np.integer)) and not isinstance(e, bool) and e > 0 else 0)
+        return k + (
+            e if isinstance(e, (int, np.integer)) and not isinstance(e, bool) and e > 0 else 0
+        )
 
     @num_envs_per_env_runner.setter
     def num_envs_per_env_runner(self, value) -> None:
@@ -747,8 +749,10 @@ class DEPOConfig(PPOConfig):
         if not self.in_evaluation:
             n_envs = self.num_envs_per_env_runner
             if n_envs % (k + e) != 0:
-                drivers = f"member j mod {k}" if e == 0 else (
-                    f"member j mod {k + e} where that is below {k}, else the ensemble"
+                drivers = (
+                    f"member j mod {k}"
+                    if e == 0
+                    else (f"member j mod {k + e} where that is below {k}, else the ensemble")
                 )
                 self._value_error(
                     f"num_envs_per_env_runner={n_envs} is not a multiple of num_policies + "

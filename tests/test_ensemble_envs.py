@@ -177,7 +177,9 @@ def loss_stats(learner, batch):
         module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=module.forward_train(batch)
     )
     learner._depo_minibatch.clear()
-    return {n: v.double().numpy() for n, v in learner._depo_iteration[DEFAULT_MODULE_ID].sums.items()}
+    return {
+        n: v.double().numpy() for n, v in learner._depo_iteration[DEFAULT_MODULE_ID].sums.items()
+    }
 
 
 @pytest.mark.parametrize("shared_critic", [False, True])
@@ -253,7 +255,9 @@ def test_env_copies_follow_k_plus_e_and_must_be_a_multiple_of_it():
     config = DEPOConfig().training(num_policies=4, num_ensemble_envs=2)
     assert config.num_envs_per_env_runner == 6
     config.env_runners(num_envs_per_env_runner=8)
-    with pytest.raises(ValueError, match="not a multiple of num_policies \\+ num_ensemble_envs = 6"):
+    with pytest.raises(
+        ValueError, match="not a multiple of num_policies \\+ num_ensemble_envs = 6"
+    ):
         config.environment(ENV).validate()
     config.env_runners(num_envs_per_env_runner=12)
     config.environment(ENV).validate()

@@ -318,4 +318,3 @@ class DEPOTorchRLModule(TorchRLModule, ValueFunctionAPI, InferenceOnlyAPI):
             return values.mean(dim=0)
         member = torch.as_tensor(member, device=values.device).long()
         return objectives.behaviour_values(values, member)
-
