@@ -147,6 +147,52 @@ def numpy_gaussian_logp(actions, mean, log_std):
     return (-0.5 * ((actions - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
 
 
+def numpy_gae(rewards, values, next_values, gamma, lam):
+    """GAE along one trajectory; ``next_values[t]`` = v(s_{t+1}) (0 after termination)."""
+    adv, running = np.zeros(len(rewards)), 0.0
+    for t in reversed(range(len(rewards))):
+        running = rewards[t] + gamma * next_values[t] - values[t] + gamma * lam * running
+        adv[t] = running
+    return adv
+
+
+def module_of(learner):
+    """The DEPO RLModule of a learner (unwrapped)."""
+    from ray.rllib.core import DEFAULT_MODULE_ID
+
+    return learner.module[DEFAULT_MODULE_ID].unwrapped()
+
+
+def connector_batch(learner, episodes):
+    """The learner connector's batch of ``episodes`` (copied), as tensors."""
+    import copy
+
+    import torch
+    from ray.rllib.core import DEFAULT_MODULE_ID
+
+    out = learner._learner_connector(
+        rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
+    )[DEFAULT_MODULE_ID]
+    return {k: torch.as_tensor(v) for k, v in out.items()}
+
+
+def loss_and_stats(learner, batch):
+    """DEPO's loss on ``batch`` and the per-member statistics it logged (numpy)."""
+    from ray.rllib.core import DEFAULT_MODULE_ID
+
+    module = module_of(learner)
+    config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
+    learner._depo_iteration.clear()
+    loss = learner.compute_loss_for_module(
+        module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=module.forward_train(batch)
+    )
+    learner._depo_minibatch.clear()
+    stats = {
+        n: v.double().numpy() for n, v in learner._depo_iteration[DEFAULT_MODULE_ID].sums.items()
+    }
+    return float(loss), stats
+
+
 def small_depo_config(env="Pendulum-v1", k=3, batch=300, config_cls=None, **training):
     """A DEPO (or ``config_cls``) config that builds in a second: small nets, local env runner.
 

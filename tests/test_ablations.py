@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import numpy_gaussian_logp, numpy_member_forward, small_depo_config
+from conftest import module_of, numpy_gaussian_logp, numpy_member_forward, small_depo_config
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -38,10 +38,6 @@ def shared_batch(learner, episodes):
         rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
     )
     return {k: torch.as_tensor(v) for k, v in out[DEFAULT_MODULE_ID].items()}
-
-
-def module_of(learner):
-    return learner.module[DEFAULT_MODULE_ID].unwrapped()
 
 
 def losses(learner, batch):

@@ -9,7 +9,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import numpy_member_forward, small_depo_config
+from conftest import (
+    connector_batch,
+    loss_and_stats,
+    module_of,
+    numpy_gae,
+    numpy_member_forward,
+    small_depo_config,
+)
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -36,40 +43,6 @@ def build(batch=300, **training):
     runner = SingleAgentEnvRunner(config=cfg)
     runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
     return cfg, learner, runner.sample(num_timesteps=batch)
-
-
-def module_of(learner):
-    return learner.module[DEFAULT_MODULE_ID].unwrapped()
-
-
-def connector_batch(learner, episodes):
-    out = learner._learner_connector(
-        rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
-    )[DEFAULT_MODULE_ID]
-    return {k: torch.as_tensor(v) for k, v in out.items()}
-
-
-def loss_and_stats(learner, batch):
-    module = module_of(learner)
-    config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
-    learner._depo_iteration.clear()
-    loss = learner.compute_loss_for_module(
-        module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=module.forward_train(batch)
-    )
-    learner._depo_minibatch.clear()
-    stats = {
-        n: v.double().numpy() for n, v in learner._depo_iteration[DEFAULT_MODULE_ID].sums.items()
-    }
-    return float(loss), stats
-
-
-def numpy_gae(rewards, values, next_values, gamma, lam):
-    """GAE along one trajectory; ``next_values[t]`` = v(s_{t+1}) (0 after termination)."""
-    adv, running = np.zeros(len(rewards)), 0.0
-    for t in reversed(range(len(rewards))):
-        running = rewards[t] + gamma * next_values[t] - values[t] + gamma * lam * running
-        adv[t] = running
-    return adv
 
 
 def test_advantages_are_standardised_task_over_the_shared_batch_diversity_per_member():

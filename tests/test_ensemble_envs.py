@@ -7,14 +7,18 @@ members' losses on its rows, which critics train on them, the metrics, and the
 config's checks.
 """
 
-import copy
-
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import numpy_member_forward, small_depo_config
-from ray.rllib.core import DEFAULT_MODULE_ID
+from conftest import (
+    connector_batch,
+    loss_and_stats,
+    module_of,
+    numpy_gae,
+    numpy_member_forward,
+    small_depo_config,
+)
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.evaluation.postprocessing import Postprocessing
@@ -105,17 +109,6 @@ def build(**training):
     return learner, runner.sample(num_timesteps=400)
 
 
-def connector_batch(learner, episodes):
-    out = learner._learner_connector(
-        rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
-    )[DEFAULT_MODULE_ID]
-    return {k: torch.as_tensor(v) for k, v in out.items()}
-
-
-def module_of(learner):
-    return learner.module[DEFAULT_MODULE_ID].unwrapped()
-
-
 def test_sampled_ensemble_rows_record_their_own_log_probs():
     learner, episodes = build()
     module = module_of(learner)
@@ -133,14 +126,6 @@ def test_sampled_ensemble_rows_record_their_own_log_probs():
         np.testing.assert_allclose(
             np.asarray(ep.get_extra_model_outputs(Columns.ACTION_LOGP)), logp, rtol=1e-4, atol=1e-4
         )
-
-
-def numpy_gae(rewards, values, next_values, gamma, lam):
-    adv, running = np.zeros(len(rewards)), 0.0
-    for t in reversed(range(len(rewards))):
-        running = rewards[t] + gamma * next_values[t] - values[t] + gamma * lam * running
-        adv[t] = running
-    return adv
 
 
 def test_ensemble_rows_advantages_use_the_mean_of_the_critics():
@@ -169,25 +154,12 @@ def test_ensemble_rows_advantages_use_the_mean_of_the_critics():
     assert offset == valid.sum() and abs((member == K).sum() - offset / (K + 1)) <= K + 1
 
 
-def loss_stats(learner, batch):
-    module = module_of(learner)
-    config = learner.config.get_config_for_module(DEFAULT_MODULE_ID)
-    learner._depo_iteration.clear()
-    learner.compute_loss_for_module(
-        module_id=DEFAULT_MODULE_ID, config=config, batch=batch, fwd_out=module.forward_train(batch)
-    )
-    learner._depo_minibatch.clear()
-    return {
-        n: v.double().numpy() for n, v in learner._depo_iteration[DEFAULT_MODULE_ID].sums.items()
-    }
-
-
 @pytest.mark.parametrize("shared_critic", [False, True])
 def test_every_member_trains_on_the_ensembles_rows_and_critics_as_configured(shared_critic):
     learner, episodes = build(use_diversity=False, critic_on_shared_batch=shared_critic)
     module = module_of(learner)
     batch = connector_batch(learner, episodes)
-    stats = loss_stats(learner, batch)
+    _, stats = loss_and_stats(learner, batch)
     valid = batch[Columns.LOSS_MASK].numpy().astype(bool)
     obs = batch[Columns.OBS].double().numpy()[valid]
     actions = batch[Columns.ACTIONS].double().numpy()[valid]

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import numpy_gaussian_logp, numpy_member_forward, small_depo_config
+from conftest import module_of, numpy_gaussian_logp, numpy_member_forward, small_depo_config
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -33,10 +33,6 @@ def build(k=3, batch=600, **training):
 @pytest.fixture(scope="module")
 def setup():
     return build(k=3, batch=600, normalize_advantages=False, critic_on_shared_batch=False)
-
-
-def module_of(learner):
-    return learner.module[DEFAULT_MODULE_ID].unwrapped()
 
 
 def connector_batch(learner, episodes):

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import numpy_member_forward, small_depo_config
+from conftest import connector_batch, module_of, numpy_member_forward, small_depo_config
 from ray.rllib.core import COMPONENT_ENV_TO_MODULE_CONNECTOR, DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -45,17 +45,6 @@ def build(batch=300, **training):
     runner = SingleAgentEnvRunner(config=cfg)
     runner.set_state({"rl_module": learner.module.get_state(inference_only=True)})
     return cfg, learner, runner, runner.sample(num_timesteps=batch)
-
-
-def module_of(learner):
-    return learner.module[DEFAULT_MODULE_ID].unwrapped()
-
-
-def connector_batch(learner, episodes):
-    out = learner._learner_connector(
-        rl_module=learner.module, episodes=copy.deepcopy(episodes), batch={}, shared_data={}
-    )[DEFAULT_MODULE_ID]
-    return {k: torch.as_tensor(v) for k, v in out.items()}
 
 
 def all_means(module, obs):
