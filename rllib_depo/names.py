@@ -88,7 +88,12 @@ def behaviour_key(i: int, num_policies: int, name: str) -> str:
     """The key of a training-sampling metric of behaviour policy ``i``: member i's
     (`member_key`) for ``i < K``, ``ensemble/{name}`` for the Eq. 6 ensemble (i = K,
     ``num_ensemble_envs``)."""
-    return member_key(i, name) if i < num_policies else f"{ENSEMBLE_EVAL}/{name}"
+    return member_key(i, name) if i < num_policies else ensemble_key(name)
+
+
+def ensemble_key(name: str) -> str:
+    """``ensemble/{name}``: the key of the Eq. 6 ensemble's training-sampling metric."""
+    return f"{ENSEMBLE_EVAL}/{name}"
 
 
 def member_name(k: int) -> str:

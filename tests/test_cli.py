@@ -586,6 +586,18 @@ def test_progress_line_best_member_skips_members_without_episodes(capsys):
         assert re.search(r"best member\s+514\.0\b", line(order)), order
     assert re.search(r"best member\s+n/a", line([math.nan, math.nan]))
     assert "return      n/a" in line([1.0])  # no overall return key: n/a, not an error
+    assert "ensemble" not in line([1.0])  # members only: no ensemble column
+
+
+def test_progress_line_shows_the_ensembles_training_return(capsys):
+    from types import SimpleNamespace
+
+    from rllib_depo.tools.runner import ProgressPrinter
+
+    runners = {"member_0/episode_return_mean": 10.0, "ensemble/episode_return_mean": 42.5}
+    result = {"training_iteration": 1, "env_runners": runners}
+    ProgressPrinter().on_trial_result(1, [], SimpleNamespace(trial_id="t"), result)
+    assert re.search(r"ensemble\s+42\.5\b", capsys.readouterr().out)
 
 
 def test_bad_command_line_values(tmp_path, capsys):

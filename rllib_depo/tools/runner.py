@@ -23,6 +23,7 @@ class ProgressPrinter(Callback):
             ENSEMBLE_EVAL,
             EPISODE_RETURN_MEAN,
             MEMBER_RETURN_KEY,
+            ensemble_key,
         )
         from rllib_depo.tools.plotting import evaluated
 
@@ -42,6 +43,10 @@ class ProgressPrinter(Callback):
         ]
         if members:
             parts.append(f"best member {_fmt(max(finite) if finite else None)}")
+        # The Eq. 6 ensemble's training episodes (num_ensemble_envs > 0 only).
+        acting = runners.get(ensemble_key(EPISODE_RETURN_MEAN))
+        if acting is not None:
+            parts.append(f"ensemble {_fmt(acting)}")
         if ensemble is not None:
             parts.append(f"eval {'ensemble' if ENSEMBLE_EVAL in ev else 'return'} {_fmt(ensemble)}")
         if DIVERSITY_REWARD_MEAN in learner:
