@@ -734,6 +734,17 @@ class DEPOConfig(PPOConfig):
                 "ensemble size with `.training(num_policies=...)` only."
             )
         e = self.num_ensemble_envs
+        user_e = (
+            (self._model_config or {}).get("num_ensemble_envs")
+            if isinstance(self._model_config, dict)
+            else None
+        )
+        if user_e is not None and user_e != e:
+            self._value_error(
+                f"model_config num_ensemble_envs={user_e} disagrees with num_ensemble_envs={e}: "
+                "the module would route sub-envs by one and the env copies would follow the "
+                "other. Set it with `.training(num_ensemble_envs=...)` only."
+            )
         if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 0:
             self._value_error(
                 f"num_ensemble_envs={e!r} is invalid: it counts the env copies the Eq. 6 "

@@ -64,7 +64,11 @@ def _kinds(x: torch.Tensor) -> str:
 
 
 def check_finite_inputs(
-    obs: torch.Tensor, rewards: torch.Tensor, member: torch.Tensor, episodes=None
+    obs: torch.Tensor,
+    rewards: torch.Tensor,
+    member: torch.Tensor,
+    episodes=None,
+    num_policies: Optional[int] = None,
 ) -> None:
     """Raises a ValueError naming the member and the quantity if a reward or observation is inf/NaN.
 
@@ -81,8 +85,9 @@ def check_finite_inputs(
         parts = []
         for k in torch.unique(member[bad_rows]).tolist():
             rows = bad_rows & (member == k)
+            who = "the Eq. 6 ensemble" if k == num_policies else f"member {k}"
             parts.append(
-                f"member {k}'s {name} contain {_kinds(values[rows])} at {int(rows.sum())} of its "
+                f"{who}'s {name} contain {_kinds(values[rows])} at {int(rows.sum())} of its "
                 f"{int((member == k).sum())} rows"
             )
         where = _first_bad_step(name, episodes)
@@ -182,7 +187,7 @@ class DEPOAdvantages(ConnectorV2):
         terminateds = col(Columns.TERMINATEDS)
         truncateds = col(Columns.TRUNCATEDS)
         member = col(MEMBER_INDEX_COLUMN, torch.long)
-        check_finite_inputs(obs, rewards, member, episodes)
+        check_finite_inputs(obs, rewards, member, episodes, module.num_policies)
         if Columns.LOSS_MASK in columns:
             mask = col(Columns.LOSS_MASK, torch.bool)
         else:

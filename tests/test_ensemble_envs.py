@@ -236,6 +236,30 @@ def test_env_copies_follow_k_plus_e_and_must_be_a_multiple_of_it():
     assert DEPOConfig().num_envs_per_env_runner == 5  # the default: members only
 
 
+def test_a_model_config_that_disagrees_with_the_setting_is_refused():
+    config = DEPOConfig().environment(ENV).rl_module(model_config={"num_ensemble_envs": 1})
+    with pytest.raises(ValueError, match="model_config num_ensemble_envs=1 disagrees"):
+        config.validate()
+
+
+def test_the_setting_survives_the_config_round_trips():
+    config = DEPOConfig().training(num_policies=3, num_ensemble_envs=1)
+    again = DEPOConfig.from_dict(config.to_dict())
+    assert (again.num_ensemble_envs, again.num_envs_per_env_runner) == (1, 4)
+    # The env copies still follow K + E when K changes later (as Tune resolves it).
+    again.training(num_policies=4)
+    assert again.num_envs_per_env_runner == 5
+    assert again.model_config["num_ensemble_envs"] == 1
+
+
+def test_a_non_finite_reward_on_the_ensembles_rows_names_the_ensemble():
+    from rllib_depo.depo_advantages import check_finite_inputs
+
+    rewards = torch.tensor([1.0, float("nan"), 2.0])
+    with pytest.raises(ValueError, match="the Eq. 6 ensemble's rewards contain NaN at 1 of its 1"):
+        check_finite_inputs(torch.zeros(3, 2), rewards, torch.tensor([0, 3, 1]), num_policies=3)
+
+
 def test_ippo_refuses_ensemble_env_copies():
     with pytest.raises(ValueError, match="IPPO|the ensemble's rows would train no member"):
         IPPOConfig().environment(ENV).training(num_ensemble_envs=1).validate()

@@ -54,7 +54,7 @@ PARAMS_FILE = "params.json"
 # Series names in ``Trial.series`` / ``Run.curve``.
 EVAL_ENSEMBLE = "eval_ensemble"  # evaluation["ensemble"]: Eq. 6 average, "DEPO avg."
 EVAL_RETURN = "eval_return"  # evaluation["env_runners"]: a plain PPO run's evaluation
-TRAIN_RETURN = "train_return"  # env_runners.episode_return_mean (all members' episodes)
+TRAIN_RETURN = "train_return"  # env_runners.episode_return_mean (all training episodes)
 TRAIN_MEMBER_MEAN = "train_member_mean"  # mean over k of member_k's training return
 TRAIN_MEMBER_BEST = "train_member_best"  # max over k of member_k's training return
 EVAL_MEMBER_MEAN = "eval_member_mean"  # mean over k of evaluation["member_k"] (where evaluated)
@@ -397,7 +397,7 @@ _RETURN_STYLES = [
     (EVAL_MEMBER_MEAN, ":", 1.5, "mean of members, evaluation"),
     (TRAIN_MEMBER_BEST, "--", 1.3, "best member, training"),
     (TRAIN_MEMBER_MEAN, ":", 1.5, "mean of members, training"),
-    (TRAIN_RETURN, "-.", 1.3, "training return (PPO; DEPO / IPPO: all members' episodes)"),
+    (TRAIN_RETURN, "-.", 1.3, "training return (PPO; DEPO / IPPO: all training episodes)"),
 ]
 
 
