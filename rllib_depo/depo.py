@@ -780,11 +780,15 @@ class DEPOConfig(PPOConfig):
                 )
             rfl = self.rollout_fragment_length
             if isinstance(rfl, int) and isinstance(tbs, int) and tbs < (k + e) * rfl:
+                copies = (
+                    f"num_policies ({k})"
+                    if e == 0
+                    else (f"num_policies + num_ensemble_envs ({k} + {e})")
+                )
                 self._value_error(
-                    f"train batch {tbs} is smaller than (num_policies + num_ensemble_envs) "
-                    f"({k + e}) x rollout_fragment_length ({rfl}) = {(k + e) * rfl}: one "
-                    "sample round of the "
-                    "members' env copies would already overshoot it. Use "
+                    f"train batch {tbs} is smaller than {copies} x rollout_fragment_length "
+                    f"({rfl}) = {(k + e) * rfl}: one sample round of the "
+                    "env copies would already overshoot it. Use "
                     "rollout_fragment_length='auto' or a larger train_batch_size."
                 )
         if self.aggregation not in AGGREGATIONS:

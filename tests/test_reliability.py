@@ -586,6 +586,13 @@ CONFIG_ROWS = {
             "rollout_fragment_length='auto' or a larger train_batch_size",
         ],
     ),
+    "batch<(K+E)*fragment": (
+        dict(batch=700, rollout_fragment_length=200, num_ensemble_envs=1),
+        [
+            "train batch 700 is smaller than num_policies + num_ensemble_envs (3 + 1) x "
+            "rollout_fragment_length (200) = 800",
+        ],
+    ),
 }
 
 
