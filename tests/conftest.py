@@ -223,6 +223,19 @@ def small_depo_config(env="Pendulum-v1", k=3, batch=300, config_cls=None, **trai
     )
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _algorithm_logs_outside_home(tmp_path_factory):
+    """An Algorithm built in this process logs to ``DEFAULT_STORAGE_PATH/<name>_<time>``
+    (RLlib's default logger creator), i.e. a new folder in the user's ~/ray_results for
+    every ``build_algo()``; the suite's go to a temporary folder instead."""
+    import ray.tune.trainable.trainable as trainable
+
+    saved = trainable.DEFAULT_STORAGE_PATH
+    trainable.DEFAULT_STORAGE_PATH = str(tmp_path_factory.mktemp("ray_results"))
+    yield
+    trainable.DEFAULT_STORAGE_PATH = saved
+
+
 @pytest.fixture(scope="session")
 def ray_session():
     import ray
