@@ -723,28 +723,20 @@ class DEPOConfig(PPOConfig):
                 "moves by tau toward the latest actor each iteration. Set "
                 "`.training(tau=...)` in (0, 1] (the paper uses 0.005)."
             )
-        user_k = (
-            (self._model_config or {}).get("num_policies")
-            if isinstance(self._model_config, dict)
-            else None
-        )
-        if user_k is not None and user_k != k:
-            self._value_error(
-                f"model_config num_policies={user_k} disagrees with num_policies={k}. Set the "
-                "ensemble size with `.training(num_policies=...)` only."
-            )
+        for name, why in (
+            ("num_policies", "it is the ensemble size"),
+            (
+                "num_ensemble_envs",
+                "the module would route sub-envs by one and the env copies follow the other",
+            ),
+        ):
+            user = self._model_config.get(name) if isinstance(self._model_config, dict) else None
+            if user is not None and user != getattr(self, name):
+                self._value_error(
+                    f"model_config {name}={user} disagrees with {name}={getattr(self, name)} "
+                    f"({why}). Set it with `.training({name}=...)` only."
+                )
         e = self.num_ensemble_envs
-        user_e = (
-            (self._model_config or {}).get("num_ensemble_envs")
-            if isinstance(self._model_config, dict)
-            else None
-        )
-        if user_e is not None and user_e != e:
-            self._value_error(
-                f"model_config num_ensemble_envs={user_e} disagrees with num_ensemble_envs={e}: "
-                "the module would route sub-envs by one and the env copies would follow the "
-                "other. Set it with `.training(num_ensemble_envs=...)` only."
-            )
         if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 0:
             self._value_error(
                 f"num_ensemble_envs={e!r} is invalid: it counts the env copies the Eq. 6 "

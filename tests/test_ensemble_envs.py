@@ -236,10 +236,13 @@ def test_env_copies_follow_k_plus_e_and_must_be_a_multiple_of_it():
     assert DEPOConfig().num_envs_per_env_runner == 5  # the default: members only
 
 
-def test_a_model_config_that_disagrees_with_the_setting_is_refused():
-    config = DEPOConfig().environment(ENV).rl_module(model_config={"num_ensemble_envs": 1})
-    with pytest.raises(ValueError, match="model_config num_ensemble_envs=1 disagrees"):
+@pytest.mark.parametrize("name, value", [("num_ensemble_envs", 1), ("num_policies", 3)])
+def test_a_model_config_that_disagrees_with_the_setting_is_refused(name, value):
+    config = DEPOConfig().environment(ENV).rl_module(model_config={name: value})
+    with pytest.raises(ValueError, match=rf"model_config {name}={value} disagrees with {name}="):
         config.validate()
+    config.training(**{name: value})  # agreeing: accepted
+    config.validate()
 
 
 def test_the_setting_survives_the_config_round_trips():
