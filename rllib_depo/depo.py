@@ -271,12 +271,13 @@ class DEPOConfig(PPOConfig):
             user = self.__dict__.get("num_envs_per_env_runner")  # configs saved by rllib-depo 0.1.0
         if user is not None:
             return user
-        k = self.__dict__.get("num_policies")
-        k = k if isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 else 1
-        e = self.__dict__.get("num_ensemble_envs", 0)
-        return k + (
-            e if isinstance(e, (int, np.integer)) and not isinstance(e, bool) and e > 0 else 0
-        )
+
+        def count(name, floor):  # the setting where it is a valid count (validate() says why not)
+            x = self.__dict__.get(name)
+            valid = isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x >= floor
+            return x if valid else floor
+
+        return count("num_policies", 1) + count("num_ensemble_envs", 0)
 
     @num_envs_per_env_runner.setter
     def num_envs_per_env_runner(self, value) -> None:
