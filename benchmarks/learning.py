@@ -615,11 +615,14 @@ def _last_result(trial_dir: str) -> dict:
     return last
 
 
-def final_scores(trial_dir: str, episodes: int, checkpoint=None, every_aggregation=True) -> dict:
+def final_scores(
+    trial_dir: str, episodes: int, checkpoint=None, every_aggregation=True, explore=False
+) -> dict:
     """The scores of checkpoint ``checkpoint`` (default: the trial's last): every member
     and aggregation (DEPO, IPPO; with ``every_aggregation=False`` only the Eq. 6
     ensemble) or the policy (PPO), ``episodes`` deterministic episodes each on one env
-    copy, and each policy's per-episode returns.
+    copy, and each policy's per-episode returns (``explore``: sampled actions, as in
+    training, instead of each policy's mean).
 
     Every policy meets the same start states: the runner reseeds its env (seed 10000)
     at each ``sample(num_episodes=...)``, so the i-th episode of every policy starts
@@ -633,15 +636,15 @@ def final_scores(trial_dir: str, episodes: int, checkpoint=None, every_aggregati
     policy = CheckpointPolicy(ckpt, seed=10_000)  # evaluation episodes unseen in training
     try:
         if policy.is_depo:
-            runs = {r.policy: r for r in policy.select_members(episodes)}
+            runs = {r.policy: r for r in policy.select_members(episodes, explore=explore)}
             if every_aggregation:
                 for agg, name in zip(AGGREGATIONS, EVAL_AGGREGATIONS):
                     runs[name] = policy.run(episodes, aggregation=agg)
                 runs[EXECUTED] = executed_ensemble(policy, episodes)
             else:
-                runs[ENSEMBLE_EVAL] = policy.run(episodes, aggregation=AVERAGE)
+                runs[ENSEMBLE_EVAL] = policy.run(episodes, aggregation=AVERAGE, explore=explore)
         else:
-            runs = {"policy": policy.run(episodes)}
+            runs = {"policy": policy.run(episodes, explore=explore)}
     finally:
         policy.close()
     return {
@@ -783,10 +786,14 @@ def finish(phase: str, env: str, variant: str, exp_dir: str, episodes: int) -> N
 # env seed as the final scores, so the first 10 of the N episodes must repeat the
 # recorded ones (checked: a mismatch stops). Written per experiment, at once, to
 # benchmarks/study/{phase}/rescored_{N}/{name}.json (to commit); the command resumes.
+# With --rescore-explore the policies sample their actions, as in training (the Eq. 6
+# ensemble with its Eq. 6 variance, sum sigma_k^2 / K^2), into rescored_explore_{N}/:
+# a diagnostic of the deterministic scores, never mixed with them.
 
 
-def _rescored_path(phase: str, name: str, episodes: int) -> str:
-    return os.path.join(SNAPSHOT, phase, f"rescored_{episodes}", name + ".json")
+def _rescored_path(phase: str, name: str, episodes: int, explore: bool = False) -> str:
+    folder = f"rescored_explore_{episodes}" if explore else f"rescored_{episodes}"
+    return os.path.join(SNAPSHOT, phase, folder, name + ".json")
 
 
 def _final_rows(args, name: str):
@@ -863,22 +870,33 @@ def rescore(args) -> int:
     n, count = args.rescore, 0
     phase_dir = os.path.join(args.storage, args.phase)
     for _, variant, _, name in jobs(args.phase):
-        out = _rescored_path(args.phase, name, n)
+        out = _rescored_path(args.phase, name, n, args.rescore_explore)
         if args.variants and variant not in args.variants:
             continue
-        if os.path.exists(out) or not done(args, name) or not claim(phase_dir, name + ".rescore"):
+        lock = name + (".rescore_explore" if args.rescore_explore else ".rescore")
+        if os.path.exists(out) or not done(args, name) or not claim(phase_dir, lock):
             continue
         try:
             start, rows = time.time(), _final_rows(args, name)
             rescored = []
             for r, t in zip(rows, _scored_trials(args, name, rows)):
-                scored = final_scores(t, n, checkpoint=r["checkpoint"], every_aggregation=False)
-                repeats = check_repeats(name, r, scored[EPISODES], args.rescore_anywhere)
+                scored = final_scores(
+                    t,
+                    n,
+                    checkpoint=r["checkpoint"],
+                    every_aggregation=False,
+                    explore=args.rescore_explore,
+                )
+                # Sampled actions cannot repeat the deterministic episodes: not checked.
+                repeats = args.rescore_explore or check_repeats(
+                    name, r, scored[EPISODES], args.rescore_anywhere
+                )
                 keep = ("phase", "env", "algo", "preset", "seed", "env_steps", "checkpoint")
                 rescored.append(
                     {k: r[k] for k in keep}
                     | {EPISODES: scored[EPISODES], LENGTHS: scored[LENGTHS]}
                     | {"cpu": CPU_MODEL, "repeats_recorded": repeats}
+                    | ({"explore": True} if args.rescore_explore else {})
                 )
             os.makedirs(os.path.dirname(out), exist_ok=True)
             with open(out + ".part", "w") as f:
@@ -887,14 +905,16 @@ def rescore(args) -> int:
             count += 1
             print(f"{name}: rescored with {n} episodes in {time.time() - start:.0f} s", flush=True)
         finally:
-            release(phase_dir, name + ".rescore")
+            release(phase_dir, lock)
     return count
 
 
-def load_rescored(phase: str):
-    """``{N: rows}`` of every ``--rescore N`` of ``phase`` (committed files)."""
+def load_rescored(phase: str, explore: bool = False):
+    """``{N: rows}`` of every ``--rescore N`` of ``phase`` (committed files; ``explore``:
+    of every ``--rescore N --rescore-explore``)."""
     out = {}
-    for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "rescored_*", "*.json"))):
+    folders = "rescored_explore_*" if explore else "rescored_[0-9]*"
+    for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, folders, "*.json"))):
         with open(path) as f:
             data = json.load(f)
         out.setdefault(data["episodes"], []).extend(data["rows"])
@@ -1018,6 +1038,8 @@ def run_workers(args) -> int:
             cmd += ["--rescore", str(args.rescore)]
         if args.rescore_anywhere:
             cmd.append("--rescore-anywhere")
+        if args.rescore_explore:
+            cmd.append("--rescore-explore")
         if args.variants:
             cmd += ["--variants", *args.variants]
         if args.seeds:
@@ -1477,6 +1499,19 @@ def report(args) -> str:
                     "",
                     paired_table(rescored, phase),
                 ]
+            for n, rescored in sorted(load_rescored(phase, explore=True).items()):
+                parts += [
+                    "",
+                    f"### {phase}, sampled actions: {n} episodes per policy "
+                    f"(`--rescore {n} --rescore-explore`)",
+                    "",
+                    "A diagnostic, not the study's scores: the same checkpoints and start "
+                    f"states, {n} episodes of the Eq. 6 ensemble and of every member (PPO: its "
+                    "policy), each sampling its actions as in training (a member with its own "
+                    "std; the ensemble with Eq. 6's, sum sigma_k^2 / K^2).",
+                    "",
+                    table([scores_from_episodes(r) for r in rescored], phase),
+                ]
     text = "\n".join(parts) + "\n"
     os.makedirs(args.storage, exist_ok=True)
     with open(os.path.join(args.storage, "tables.md"), "w") as f:
@@ -1609,6 +1644,13 @@ def main(argv=None):
         "ones do not repeat the recorded ones (still stops on the scoring CPU model)",
     )
     p.add_argument(
+        "--rescore-explore",
+        action="store_true",
+        help="with --rescore: sample actions as in training instead of acting "
+        f"deterministically, into {SNAPSHOT}/PHASE/rescored_explore_N (a diagnostic; "
+        "the deterministic scores stay the study's)",
+    )
+    p.add_argument(
         "--snapshot",
         action="store_true",
         help=f"copy finished experiments' scores and curves into {SNAPSHOT}, and archive "
@@ -1647,8 +1689,9 @@ def main(argv=None):
         p.error(
             f"--rescore {args.rescore}: need at least 2 episodes per policy (a standard error)."
         )
-    if args.rescore_anywhere and args.rescore is None:
-        p.error("--rescore-anywhere only applies with --rescore N.")
+    for flag in ("rescore_anywhere", "rescore_explore"):
+        if getattr(args, flag) and args.rescore is None:
+            p.error(f"--{flag.replace('_', '-')} only applies with --rescore N.")
     unknown = sorted(set(args.variants or ()) - set(PHASES[args.phase]["variants"]))
     if unknown:
         p.error(
