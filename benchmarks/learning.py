@@ -488,7 +488,8 @@ PHASES = {
     "more-seeds": {
         "envs": ("Hopper", "Walker2d"),
         "steps": CONFIRMATION_STEPS,
-        "seeds": (3, 4),
+        # Seeds 5-6 added 2026-12-22 (round 16): DEPOConfig() and PPO only.
+        "seeds": (3, 4, 5, 6),
         "eval_every": None,
         "per_seed": True,
         # Added 2026-12-22: round 13 made depo-default-clipnet DEPOConfig(); its seeds
