@@ -230,6 +230,11 @@ class DEPOConfig(PPOConfig):
         256x256 ReLU networks, no observation filter, and its mechanisms (KL to the
         behaviour member, unbounded diversity, tau 0.005, one clip per member).
 
+        Evaluation stays deterministic. The paper samples its test actions (Eq. 6,
+        Table 3): ``.evaluation(evaluation_config={"explore": True})`` gives that
+        protocol, where the Eq. 6 average of K samples has std sigma / sqrt(K) against
+        each member's sigma.
+
         Example:
             >>> from rllib_depo import DEPOConfig
             >>> config = DEPOConfig.paper().environment("Walker2d-v5").training(lr=2e-4)
