@@ -888,10 +888,11 @@ def rescore(args) -> int:
                     every_aggregation=False,
                     explore=args.rescore_explore,
                 )
-                # Sampled actions cannot repeat the deterministic episodes: not checked.
-                repeats = args.rescore_explore or check_repeats(
-                    name, r, scored[EPISODES], args.rescore_anywhere
-                )
+                # Sampled actions cannot repeat the deterministic episodes: not checked
+                # (recorded as null).
+                repeats = None
+                if not args.rescore_explore:
+                    repeats = check_repeats(name, r, scored[EPISODES], args.rescore_anywhere)
                 keep = ("phase", "env", "algo", "preset", "seed", "env_steps", "checkpoint")
                 rescored.append(
                     {k: r[k] for k in keep}
