@@ -15,9 +15,24 @@ os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+# A child process that builds an Algorithm outside Tune would make an empty
+# ~/ray_results/<time> folder (see `_algorithm_logs_outside_home`); such a child runs this
+# first, and `child_env` names the suite's temporary folder for it.
+CHILD_RESULTS = (
+    "import os as _os\n"
+    "import ray.tune.trainable.trainable as _trainable\n"
+    "_trainable.DEFAULT_STORAGE_PATH = _os.environ.get("
+    "'DEPO_TEST_RAY_RESULTS', _trainable.DEFAULT_STORAGE_PATH)\n"
+)
+
+
 def child_env(**extra):
-    """Environment of a child Python process: this repo importable, logs quiet, no cluster address."""
+    """Environment of a child Python process: this repo importable, logs quiet, no cluster
+    address, and the suite's folder for Algorithm logs (`CHILD_RESULTS`)."""
+    import ray.tune.trainable.trainable as trainable
+
     env = dict(os.environ)
+    env["DEPO_TEST_RAY_RESULTS"] = trainable.DEFAULT_STORAGE_PATH
     env["PYTHONPATH"] = os.pathsep.join(p for p in (REPO, env.get("PYTHONPATH")) if p)
     env.setdefault("RAY_DEDUP_LOGS", "0")
     env.pop("RAY_ADDRESS", None)
@@ -225,9 +240,10 @@ def small_depo_config(env="Pendulum-v1", k=3, batch=300, config_cls=None, **trai
 
 @pytest.fixture(autouse=True, scope="session")
 def _algorithm_logs_outside_home(tmp_path_factory):
-    """An Algorithm built in this process logs to ``DEFAULT_STORAGE_PATH/<name>_<time>``
-    (RLlib's default logger creator), i.e. a new folder in the user's ~/ray_results for
-    every ``build_algo()``; the suite's go to a temporary folder instead."""
+    """A Trainable built outside Tune (every ``build_algo()`` and ``from_checkpoint()``)
+    makes a folder ``DEFAULT_STORAGE_PATH/<time>`` (Ray Tune's ``Trainable._setup_logdir``),
+    i.e. a new folder in the user's ~/ray_results; the suite's go to a temporary folder
+    instead, in this process and (``child_env``, ``CHILD_RESULTS``) in its children."""
     import ray.tune.trainable.trainable as trainable
 
     saved = trainable.DEFAULT_STORAGE_PATH

@@ -20,7 +20,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import checkpoint_dirs, kill_after_checkpoints, small_depo_config, spawn
+from conftest import (
+    CHILD_RESULTS,
+    checkpoint_dirs,
+    kill_after_checkpoints,
+    small_depo_config,
+    spawn,
+)
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.env.env_runner_group import EnvRunnerGroup
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -394,7 +400,7 @@ finally:
 def test_depo_trains_on_a_two_node_cluster_via_ray_address():
     # Unix socket paths are limited to ~107 characters: keep the temp dir short.
     ray_tmp = tempfile.mkdtemp(prefix="rdc", dir="/tmp")
-    proc = spawn([sys.executable, "-c", CLUSTER, DRIVER], RAY_TMPDIR=ray_tmp)
+    proc = spawn([sys.executable, "-c", CLUSTER, CHILD_RESULTS + DRIVER], RAY_TMPDIR=ray_tmp)
     try:
         out, _ = proc.communicate(timeout=500)
     finally:

@@ -6,14 +6,13 @@ episodes span iterations, so the env's physics, TimeLimit counter, ``np_random``
 and the in-progress episodes must come back along with the learner.
 """
 
-import os
 import pickle
 import sys
 import textwrap
 
 import numpy as np
 import pytest
-from conftest import run_group
+from conftest import CHILD_RESULTS, child_env, run_group
 from ray.rllib.core import DEFAULT_MODULE_ID
 
 pytestmark = pytest.mark.slow
@@ -123,16 +122,9 @@ WORKER = textwrap.dedent(
 
 def run_worker(tmp_path, mode, name, num_env_runners, disable_resume=False):
     script = tmp_path / "resume_worker.py"
-    script.write_text(WORKER)
+    script.write_text(CHILD_RESULTS + WORKER)
     out = tmp_path / f"{name}.pkl"
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(
-        os.environ,
-        OMP_NUM_THREADS="1",
-        RAY_DEDUP_LOGS="0",
-        DEPO_TEST_ENV_RUNNERS=str(num_env_runners),
-    )
-    env["PYTHONPATH"] = repo + os.pathsep + env.get("PYTHONPATH", "")
+    env = child_env(OMP_NUM_THREADS="1", DEPO_TEST_ENV_RUNNERS=str(num_env_runners))
     if disable_resume:
         env["DEPO_TEST_DISABLE_RESUME"] = "1"
     code, stdout, stderr = run_group(
