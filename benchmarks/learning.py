@@ -1394,14 +1394,15 @@ def pooled_table(rows, phase: str) -> str:
     the per-seed scores, the ratio of means to PPO's, and d = mean ensemble - mean PPO
     policy with the standard error of a difference of two independent means,
     sqrt(se_A^2 + se_P^2) (``_mean_se`` over seeds; a seed pairs only the
-    evaluation start states, not the two algorithms' training). The verdict is round
-    10's rule (docs/learning.md): "ahead" if d > 2 SE, "behind" if d < -2 SE, else
-    "level"."""
+    evaluation start states, not the two algorithms' training), both over the seeds
+    that the variant and PPO both finished (PPO may have run seeds the variant has not
+    yet). The verdict is round 10's rule (docs/learning.md): "ahead" if d > 2 SE,
+    "behind" if d < -2 SE, else "level"."""
     spec = PHASES[phase]
     phases = (spec["pools_with"], phase)
     out = [
-        "| env | variant | seeds | per seed (PPO: policy) | mean | / PPO | d = mean - PPO "
-        "+- SE | verdict | ensemble - best member, per seed |",
+        "| env | variant | seeds | per seed (PPO: policy) | mean | / PPO (same seeds) "
+        "| d = mean - PPO +- SE | verdict | ensemble - best member, per seed |",
         "|" + " --- |" * 9,
     ]
 
@@ -1414,8 +1415,7 @@ def pooled_table(rows, phase: str) -> str:
         return sorted(sel, key=lambda r: r["seed"])
 
     for env in spec["envs"]:
-        ppo = [r["policy"] for r in pick(env, "ppo")]
-        ppo_mean, ppo_se = _mean_se(ppo) if ppo else (None, None)
+        ppo = {r["seed"]: r["policy"] for r in pick(env, "ppo")}
         for variant in spec["variants"]:
             sel = pick(env, variant)
             if not sel:
@@ -1428,6 +1428,9 @@ def pooled_table(rows, phase: str) -> str:
             if is_ppo or not ppo:
                 cells += ["1" if is_ppo else "n/a", "n/a", "n/a", "n/a"]
             else:
+                both = [r for r in sel if r["seed"] in ppo]
+                mean, se = _mean_se([r["ensemble"] for r in both])
+                ppo_mean, ppo_se = _mean_se([ppo[r["seed"]] for r in both])
                 d, se = mean - ppo_mean, math.hypot(se, ppo_se)
                 verdict = "ahead" if d > 2 * se else "behind" if d < -2 * se else "level"
                 gaps = " / ".join(f"{r['ensemble'] - r['best_member']:+.0f}" for r in sel)
