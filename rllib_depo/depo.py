@@ -781,7 +781,7 @@ class DEPOConfig(PPOConfig):
                 copies = (
                     f"num_policies ({k})"
                     if e == 0
-                    else (f"num_policies + num_ensemble_envs ({k} + {e})")
+                    else f"num_policies + num_ensemble_envs ({k} + {e})"
                 )
                 self._value_error(
                     f"train batch {tbs} is smaller than {copies} x rollout_fragment_length "
