@@ -1397,14 +1397,26 @@ def pooled_table(rows, phase: str) -> str:
     evaluation start states, not the two algorithms' training), both over the seeds
     that the variant and PPO both finished (PPO may have run seeds the variant has not
     yet). The verdict is round 10's rule (docs/learning.md): "ahead" if d > 2 SE,
-    "behind" if d < -2 SE, else "level"."""
+    "behind" if d < -2 SE, else "level". The last column is target (2) without
+    selection bias: per seed, the ensemble's mean return minus its held-out best
+    member's (``held_out_best``) on the same episodes, then mean +- standard error over
+    the variant's seeds (n/a where a row has no per-episode returns)."""
     spec = PHASES[phase]
     phases = (spec["pools_with"], phase)
     out = [
         "| env | variant | seeds | per seed (PPO: policy) | mean | / PPO (same seeds) "
-        "| d = mean - PPO +- SE | verdict | ensemble - best member, per seed |",
-        "|" + " --- |" * 9,
+        "| d = mean - PPO +- SE | verdict | ensemble - best member, per seed "
+        "| ensemble - best member held out, over seeds |",
+        "|" + " --- |" * 10,
     ]
+
+    def held_out_gap(r):
+        ep = r.get(EPISODES)
+        if not ep:
+            return None
+        members = sorted((k for k in ep if k.startswith("member_")), key=lambda k: int(k[7:]))
+        held = held_out_best(ep, members)
+        return sum(ep["ensemble"]) / len(held) - sum(held) / len(held)
 
     def pick(env, variant):
         sel = [
@@ -1426,7 +1438,7 @@ def pooled_table(rows, phase: str) -> str:
             mean, se = _mean_se(xs)
             cells = [" / ".join(f"{x:.0f}" for x in xs), f"{mean:.0f}"]
             if is_ppo or not ppo:
-                cells += ["1" if is_ppo else "n/a", "n/a", "n/a", "n/a"]
+                cells += ["1" if is_ppo else "n/a", "n/a", "n/a", "n/a", "n/a"]
             else:
                 both = [r for r in sel if r["seed"] in ppo]
                 mean, se = _mean_se([r["ensemble"] for r in both])
@@ -1434,11 +1446,18 @@ def pooled_table(rows, phase: str) -> str:
                 d, se = mean - ppo_mean, math.hypot(se, ppo_se)
                 verdict = "ahead" if d > 2 * se else "behind" if d < -2 * se else "level"
                 gaps = " / ".join(f"{r['ensemble'] - r['best_member']:+.0f}" for r in sel)
+                held = [held_out_gap(r) for r in sel]
+                if None in held:
+                    held_cell = "n/a"
+                else:
+                    held_mean, held_se = _mean_se(held)
+                    held_cell = f"{held_mean:+.0f} +- {held_se:.0f} ({len(held)} seeds)"
                 cells += [
                     f"{mean / ppo_mean:.2f}x",
                     f"{d:+.0f} +- {se:.0f}",
                     verdict,
                     gaps,
+                    held_cell,
                 ]
             out.append(f"| {env}-v5 | {variant} | {seeds} | " + " | ".join(cells) + " |")
     return "\n".join(out)
@@ -1504,6 +1523,15 @@ def report(args) -> str:
                     "",
                     paired_table(rescored, phase),
                 ]
+                if spec.get("pools_with"):
+                    other = load_rescored(spec["pools_with"]).get(n, [])
+                    parts += [
+                        "",
+                        f"Pooled with {spec['pools_with']}'s `--rescore {n}` (the same "
+                        "columns as the pooled table above, from these episodes):",
+                        "",
+                        pooled_table([scores_from_episodes(r) for r in other + rescored], phase),
+                    ]
             for n, rescored in sorted(load_rescored(phase, explore=True).items()):
                 parts += [
                     "",
