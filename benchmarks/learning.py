@@ -335,6 +335,17 @@ def _variants():
         "DEPO",
         {**v["depo-default-clipnet"][1], "num_ensemble_envs": 1},
     )
+    # Round 17 (added 2026-12-23): the ensemble ablated. DEPOConfig()'s mechanisms with
+    # one member (K = 1) on PPO's 5 env copies x 400 steps: the same samples as PPO and
+    # as K = 5, every row the member's own, so the shared batch, the KL to the behaviour
+    # member and Eq. 6 have nothing to share. What is left is what DEPO adds to one
+    # policy: the two-side clip (Eq. 18), the KL coefficient adapted on the member's own
+    # step, the kl_target schedule 0.1 -> 0.01 and separate actor / critic clips. Does
+    # the default's lead over PPO come from the ensemble or from those?
+    v["depo-default-clipnet-k1"] = (
+        "DEPO",
+        {**v["depo-default-clipnet"][1], "num_policies": 1, "num_envs_per_env_runner": 5},
+    )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -477,6 +488,8 @@ PHASES = {
             # Added 2026-12-22 (round 15): the Eq. 6 ensemble drives one env copy in
             # training (see _variants).
             "depo-default-clipnet-ensenv",
+            # Added 2026-12-23 (round 17): the default with one member (see _variants).
+            "depo-default-clipnet-k1",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
@@ -516,8 +529,9 @@ def make_config(env: str, variant: str, eval_every):
     precision = settings.pop("learner_precision", "fp32")
     # K members, one env copy each, plus the ensemble's (PPO and IPPO keep NUM_POLICIES
     # env copies).
+    # A variant may set its env copies (depo-default-clipnet-k1: one member on PPO's 5).
     k = settings.pop("num_policies", NUM_POLICIES)
-    n_envs = k + settings.get("num_ensemble_envs", 0)
+    n_envs = settings.pop("num_envs_per_env_runner", k + settings.get("num_ensemble_envs", 0))
     cls = IPPOConfig if algo == "IPPO" else DEPOConfig
     config = (
         cls()
