@@ -527,9 +527,9 @@ def make_config(env: str, variant: str, eval_every):
     settings = dict(settings)
     obs_filter = settings.pop("observation_filter", "NoFilter")
     precision = settings.pop("learner_precision", "fp32")
-    # K members, one env copy each, plus the ensemble's (PPO and IPPO keep NUM_POLICIES
-    # env copies).
-    # A variant may set its env copies (depo-default-clipnet-k1: one member on PPO's 5).
+    # K members, one env copy each, plus the ensemble's, unless the variant sets its env
+    # copies (depo-default-clipnet-k1: one member on PPO's 5); PPO and IPPO keep
+    # NUM_POLICIES env copies.
     k = settings.pop("num_policies", NUM_POLICIES)
     n_envs = settings.pop("num_envs_per_env_runner", k + settings.get("num_ensemble_envs", 0))
     cls = IPPOConfig if algo == "IPPO" else DEPOConfig
@@ -1342,6 +1342,11 @@ def _mean_se(xs):
     return m, se
 
 
+def member_keys(ep: dict) -> list:
+    """The members' keys of a row's per-episode returns, in member order."""
+    return sorted((k for k in ep if k.startswith("member_")), key=lambda k: int(k[7:]))
+
+
 def held_out_best(ep: dict, members) -> list:
     """The best member's returns with no selection bias, by 2-fold cross-fitting: the
     member with the highest mean on the even-numbered episodes is scored on the odd ones,
@@ -1389,7 +1394,7 @@ def paired_table(rows, phase: str) -> str:
                 "| n/a | n/a | n/a | n/a | n/a | n/a | n/a |"
             )
             continue
-        members = sorted((k for k in ep if k.startswith("member_")), key=lambda k: int(k[7:]))
+        members = member_keys(ep)
         best = max(members, key=lambda k: sum(ep[k]))
         ens = ep["ensemble"]
         mean_member = [sum(ep[k][i] for k in members) / len(members) for i in range(len(ens))]
@@ -1428,9 +1433,8 @@ def pooled_table(rows, phase: str) -> str:
         ep = r.get(EPISODES)
         if not ep:
             return None
-        members = sorted((k for k in ep if k.startswith("member_")), key=lambda k: int(k[7:]))
-        held = held_out_best(ep, members)
-        return sum(ep["ensemble"]) / len(held) - sum(held) / len(held)
+        held = held_out_best(ep, member_keys(ep))
+        return sum(ep["ensemble"]) / len(ep["ensemble"]) - sum(held) / len(held)
 
     def pick(env, variant):
         sel = [
