@@ -22,9 +22,9 @@ Phases (``PHASES``):
 - ``confirmation``: Hopper-v5 and Walker2d-v5, 1M env steps, seeds 0-2: DEPO with
   the chosen defaults, DEPO with the paper's mechanisms, PPO, IPPO; one experiment
   per seed (``{env}-{variant}-seed{n}``), run seed by seed (see ``jobs``).
-- ``more-seeds``: the confirmation's protocol on seeds 3-4 for ``DEPOConfig()``
-  (that of rounds 9-12 and that of round 13) and PPO; the report pools them with the
-  confirmation's seeds 0-2.
+- ``more-seeds``: the confirmation's protocol on seeds 3-6 for ``DEPOConfig()``
+  (that of rounds 9-12 on seeds 3-4; that of round 13 and PPO on 3-6; its K = 1,
+  round 18, on 3-6); the report pools them with the confirmation's seeds 0-2.
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
   learner in fp32 and under bf16 autocast (``learner_precision``). Needs a CPU with
   bf16 instructions (AVX512-BF16 / AMX): elsewhere DEPO refuses bf16 before training.
@@ -507,7 +507,13 @@ PHASES = {
         "per_seed": True,
         # Added 2026-12-22: round 13 made depo-default-clipnet DEPOConfig(); its seeds
         # 3-4 against the same PPO seeds.
-        "variants": ("depo-default-klstep-kltsched", "ppo", "depo-default-clipnet"),
+        # Added 2026-12-23 (round 18): round 17's K = 1 on seeds 3-6.
+        "variants": (
+            "depo-default-klstep-kltsched",
+            "ppo",
+            "depo-default-clipnet",
+            "depo-default-clipnet-k1",
+        ),
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",
     },
