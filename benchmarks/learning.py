@@ -516,6 +516,9 @@ PHASES = {
         ),
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",
+        # Rounds 17-18: the default (K = 5) against its K = 1 over the pooled seeds
+        # (contrast_table).
+        "contrasts": (("depo-default-clipnet", "depo-default-clipnet-k1"),),
     },
 }
 
@@ -1487,6 +1490,51 @@ def pooled_table(rows, phase: str) -> str:
     return "\n".join(out)
 
 
+def contrast_table(rows, phase: str) -> str:
+    """A ``pools_with`` phase's ``contrasts``, pairs (A, B) of ensemble variants: per env,
+    over the seeds both finished in the two phases, d = mean ensemble of A - mean of B
+    with the standard error of a difference of two independent means,
+    sqrt(se_A^2 + se_B^2) (``_mean_se`` over seeds; a seed does not pair the two
+    trainings: the variants draw different random streams). The verdict is that of
+    rounds 17-18 (docs/learning.md): "A ahead" if d > 2 SE, "B ahead" if d < -2 SE,
+    else "not shown"."""
+    spec = PHASES[phase]
+    phases = (spec["pools_with"], phase)
+    out = [
+        "| env | A | B | seeds | A per seed (mean) | B per seed (mean) | A / B "
+        "| d = A - B +- SE | d / SE | verdict |",
+        "|" + " --- |" * 10,
+    ]
+
+    def by_seed(env, variant):
+        return {
+            r["seed"]: r["ensemble"]
+            for r in rows
+            if r["phase"] in phases and r["env"] == f"{env}-v5" and r["preset"] == variant
+        }
+
+    for env in spec["envs"]:
+        for a, b in spec.get("contrasts", ()):
+            xa, xb = by_seed(env, a), by_seed(env, b)
+            seeds = sorted(set(xa) & set(xb))
+            if len(seeds) < 2:
+                continue
+            (ma, sa), (mb, sb) = _mean_se([xa[s] for s in seeds]), _mean_se([xb[s] for s in seeds])
+            d, se = ma - mb, math.hypot(sa, sb)
+            verdict = f"{a} ahead" if d > 2 * se else f"{b} ahead" if d < -2 * se else "not shown"
+            cells = [
+                "/".join(map(str, seeds)),
+                " / ".join(f"{xa[s]:.0f}" for s in seeds) + f" ({ma:.0f})",
+                " / ".join(f"{xb[s]:.0f}" for s in seeds) + f" ({mb:.0f})",
+                f"{ma / mb:.2f}x",
+                f"{d:+.0f} +- {se:.0f}",
+                f"{d / se:.1f}",
+                verdict,
+            ]
+            out.append(f"| {env}-v5 | {a} | {b} | " + " | ".join(cells) + " |")
+    return "\n".join(out) if len(out) > 2 else ""
+
+
 def report(args) -> str:
     rows = load_rows(args.storage)
     os.makedirs(DOCS, exist_ok=True)
@@ -1531,6 +1579,15 @@ def report(args) -> str:
                     "",
                     pooled_table(rows, phase),
                 ]
+                contrasts = contrast_table(rows, phase)
+                if contrasts:
+                    parts += [
+                        "",
+                        "Contrasts between ensemble variants over the seeds both finished "
+                        "(rounds 17-18: the default against its K = 1):",
+                        "",
+                        contrasts,
+                    ]
             for n, rescored in sorted(load_rescored(phase).items()):
                 parts += [
                     "",
