@@ -68,6 +68,7 @@ import json
 import math
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import time
@@ -1634,6 +1635,45 @@ def report(args) -> str:
     return text
 
 
+def reached_table(threshold: float) -> str:
+    """A diagnostic of the committed curves (``SNAPSHOT``; snapshot first): per env and
+    variant, over every trial of a phase of at least ``CONFIRMATION_STEPS``, how many
+    trials' training return (the stochastic ``train_return`` curve, not a final score)
+    never reached ``threshold``, which ones, and the median env steps at which the
+    others first did. Written for Walker2d's plateau (docs/learning.md, round 18): a run
+    whose return stays below about 2100 and never learns to walk."""
+    found = collections.defaultdict(list)
+    for phase, spec in PHASES.items():
+        if spec["steps"] < CONFIRMATION_STEPS:
+            continue
+        for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "*.json"))):
+            with open(path) as f:
+                snap = json.load(f)
+            r = snap["rows"][0]
+            for curve in snap["curves"].values():
+                pairs = [
+                    (s, x) for s, x in zip(curve["steps"], curve["train_return"]) if x is not None
+                ]
+                first = next((s for s, x in pairs if x >= threshold), None)
+                best = max(x for _, x in pairs)
+                found[(r["env"], r["preset"])].append((r["seed"], first, best))
+    out = [
+        f"| env | variant | trials | never reached {threshold:.0f} (seed: max) "
+        "| the others: median env steps to reach it |",
+        "|" + " --- |" * 5,
+    ]
+    for (env, variant), trials in sorted(found.items()):
+        never = [f"{seed}: {best:.0f}" for seed, first, best in sorted(trials) if first is None]
+        reached = [first for _, first, _ in trials if first is not None]
+        median = f"{statistics.median(reached) / 1000:.0f}k" if reached else "n/a"
+        out.append(
+            f"| {env} | {variant} | {len(trials)} | {len(never)}"
+            + (f" ({', '.join(never)})" if never else "")
+            + f" | {median} |"
+        )
+    return "\n".join(out)
+
+
 TABLES_BEGIN, TABLES_END = "<!-- tables: benchmarks/learning.py --report -->", "<!-- /tables -->"
 
 
@@ -1771,6 +1811,13 @@ def main(argv=None):
         "unfinished ones (newest checkpoints) for the next session (to commit)",
     )
     p.add_argument(
+        "--reached",
+        type=float,
+        metavar="R",
+        help="print, per env and variant of the >= 1M-step phases, the committed trials "
+        "whose training return never reached R; train nothing",
+    )
+    p.add_argument(
         "--plot", action="store_true", help="with --report: also draw docs/learning_{env}.png"
     )
     p.add_argument(
@@ -1831,6 +1878,9 @@ def main(argv=None):
     if args.snapshot:
         print(f"{snapshot(args)} experiments written to {SNAPSHOT}")
         print(f"{archive_unfinished(args)} unfinished experiments archived (to continue)")
+        return 0
+    if args.reached is not None:
+        print(reached_table(args.reached))
         return 0
     if args.report:
         print(report(args))
