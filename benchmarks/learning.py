@@ -1112,6 +1112,8 @@ CURVE_KEYS = {
     "diversity": "learners/default_policy/diversity_reward_mean",
     "similarity": "learners/default_policy/objective_similarity",
     "out_of_bounds": "learners/default_policy/means_out_of_bounds",
+    # the members' mean exploration noise (added 2026-12-23, round 18; None before)
+    "action_std": "learners/default_policy/action_std",
     # return_scaling's divisor (round 14's variants; None elsewhere)
     "return_scale": "learners/default_policy/return_scale",
     "eval_ensemble": "evaluation/ensemble/episode_return_mean",
@@ -1674,6 +1676,51 @@ def reached_table(threshold: float) -> str:
     return "\n".join(out)
 
 
+def final_std_table() -> str:
+    """A diagnostic of the committed final checkpoints (``_final_archive``): per env and
+    variant of the >= ``CONFIRMATION_STEPS`` phases, each trial's exploration noise at
+    the end, exp(log_std) averaged over the action dimensions and the members (PPO: its
+    one state-independent log_std), beside its final score. Written for round 18
+    (docs/learning.md): K = 1's exploration collapse."""
+    import pickle
+    import tarfile
+
+    import numpy as np
+
+    found = collections.defaultdict(list)
+    for phase, spec in PHASES.items():
+        if spec["steps"] < CONFIRMATION_STEPS:
+            continue
+        for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "*.json"))):
+            name = os.path.basename(path)[:-5]
+            if not os.path.exists(_final_archive(phase, name)):
+                continue
+            with open(path) as f:
+                r = json.load(f)["rows"][0]
+            with tarfile.open(_final_archive(phase, name)) as tar:
+                member = next(
+                    m
+                    for m in tar.getmembers()
+                    if m.name.endswith("default_policy/module_state.pkl")
+                )
+                state = pickle.load(tar.extractfile(member))
+            log_std = np.asarray(state["log_std"] if "log_std" in state else state["pi.log_std"])
+            score = r["policy"] if r["algo"] == "PPO" else r["ensemble"]
+            found[(r["env"], r["preset"])].append((r["seed"], float(np.exp(log_std).mean()), score))
+    out = [
+        "| env | variant | trials | final std per seed (score) | mean std | min - max |",
+        "|" + " --- |" * 6,
+    ]
+    for (env, variant), trials in sorted(found.items()):
+        stds = [x for _, x, _ in trials]
+        cells = " / ".join(f"{seed}: {x:.2f} ({score:.0f})" for seed, x, score in sorted(trials))
+        out.append(
+            f"| {env} | {variant} | {len(trials)} | {cells} | {sum(stds) / len(stds):.3f} "
+            f"| {min(stds):.2f} - {max(stds):.2f} |"
+        )
+    return "\n".join(out)
+
+
 TABLES_BEGIN, TABLES_END = "<!-- tables: benchmarks/learning.py --report -->", "<!-- /tables -->"
 
 
@@ -1818,6 +1865,12 @@ def main(argv=None):
         "whose training return never reached R; train nothing",
     )
     p.add_argument(
+        "--final-std",
+        action="store_true",
+        help="print, per env and variant of the >= 1M-step phases, each committed final "
+        "checkpoint's exploration noise (mean exp(log_std)) beside its score; train nothing",
+    )
+    p.add_argument(
         "--plot", action="store_true", help="with --report: also draw docs/learning_{env}.png"
     )
     p.add_argument(
@@ -1878,6 +1931,9 @@ def main(argv=None):
     if args.snapshot:
         print(f"{snapshot(args)} experiments written to {SNAPSHOT}")
         print(f"{archive_unfinished(args)} unfinished experiments archived (to continue)")
+        return 0
+    if args.final_std:
+        print(final_std_table())
         return 0
     if args.reached is not None:
         print(reached_table(args.reached))
