@@ -32,6 +32,10 @@ KL_TARGET = "kl_target"
 # and the fraction of member k's action-mean components outside the executed bounds.
 MEMBER_SPREAD = "member_spread"
 MEANS_OUT_OF_BOUNDS = "means_out_of_bounds"
+# Member k's exploration noise, exp(log_std_k) averaged over the action dimensions
+# (and over the iteration's minibatches): how far it still explores. Logged for the
+# study's exploration collapse (docs/learning.md, round 18).
+ACTION_STD = "action_std"
 # Minibatch steps skipped this iteration because a gradient was not finite: per
 # member under member_key(k, ...), summed over members without the prefix.
 SKIPPED_UPDATES = "num_skipped_updates"
@@ -57,6 +61,7 @@ LEARNER_METRICS = (
     DIVERSITY_REWARD_MEAN,
     MEMBER_SPREAD,
     MEANS_OUT_OF_BOUNDS,
+    ACTION_STD,
     OBJECTIVE_SIMILARITY,
     ACTOR_GRAD_NORM,
     CRITIC_GRAD_NORM,

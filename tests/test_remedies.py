@@ -19,6 +19,7 @@ from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
 from rllib_depo import DEPOConfig, IPPOConfig, ppo_config_like
 from rllib_depo.depo_learner import kl_target_now
 from rllib_depo.names import (
+    ACTION_STD,
     ACTOR_GRAD_NORM,
     CRITIC_GRAD_NORM,
     DIV_REWARDS,
@@ -644,3 +645,16 @@ def test_diagnostics_are_logged_for_every_member():
     for name in (MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS):
         assert name in results and f"member_0/{name}" in results
     assert float(results[MEMBER_SPREAD].peek()) > 0.0
+
+
+def test_action_std_is_each_members_exploration_noise():
+    """ACTION_STD is exp(log_std_k) averaged over the action dims, per member, against
+    numpy on distinct stds (a mean of log_std, or one std for all members, would
+    fail)."""
+    _, learner, _, episodes = build(use_diversity=False)
+    module = module_of(learner)
+    with torch.no_grad():
+        module.log_std.copy_(torch.linspace(-1.5, 0.5, module.log_std.numel()).reshape(K, -1))
+    ref = np.exp(module.log_std.detach().double().numpy()).mean(axis=1)
+    batch = connector_batch(learner, episodes)
+    np.testing.assert_allclose(loss_stats(learner, batch)[ACTION_STD], ref, rtol=1e-6)

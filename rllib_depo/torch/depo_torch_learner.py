@@ -38,6 +38,7 @@ from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 from rllib_depo import objectives
 from rllib_depo.depo_learner import DEPOLearner, kl_target_now
 from rllib_depo.names import (
+    ACTION_STD,
     ACTOR_GRAD_NORM,
     BETA,
     BOOTSTRAP_MASK,
@@ -355,6 +356,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             DIVERSITY_REWARD_MEAN: div_reward_mean,
             MEMBER_SPREAD: masked_mean(batch[MEMBER_SPREAD_COLUMN].float().transpose(0, 1)),
             MEANS_OUT_OF_BOUNDS: masked_mean(batch[OUT_OF_BOUNDS_COLUMN].float().transpose(0, 1)),
+            ACTION_STD: log_std.exp().mean(dim=(1, 2)),
         }
         iteration = self._depo_iteration.setdefault(module_id, _Iteration())
         iteration.add(stats)
@@ -664,7 +666,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
                     logged[member_key(k, name)] = float(v)
             for k, c in enumerate(self.curr_kl_coeffs_per_module[module_id].detach().cpu().numpy()):
                 logged[member_key(k, KL_COEFF)] = float(c)
-            means_over_members = [MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS]
+            means_over_members = [MEMBER_SPREAD, MEANS_OUT_OF_BOUNDS, ACTION_STD]
             if config.use_diversity:
                 means_over_members += [DIVERSITY_REWARD_MEAN, OBJECTIVE_SIMILARITY]  # Figs. 5, 7
             for name in means_over_members:
