@@ -347,6 +347,12 @@ def _variants():
         "DEPO",
         {**v["depo-default-clipnet"][1], "num_policies": 1, "num_envs_per_env_runner": 5},
     )
+    # Round 19 (a pilot, docs/learning.md): K = 1 with a constant kl_target 0.01, PPO's,
+    # instead of the schedule 0.1 -> 0.01. Does the schedule make one member's std fall?
+    v["depo-default-clipnet-k1-nokltsched"] = (
+        "DEPO",
+        {**v["depo-default-clipnet-k1"][1], "kl_target_schedule": None},
+    )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -514,6 +520,8 @@ PHASES = {
             "ppo",
             "depo-default-clipnet",
             "depo-default-clipnet-k1",
+            # Added 2026-12-23 (round 19, a pilot): K = 1 without the kl_target schedule.
+            "depo-default-clipnet-k1-nokltsched",
         ),
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",
