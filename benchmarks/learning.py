@@ -1482,7 +1482,15 @@ def pooled_table(rows, phase: str) -> str:
                 mean, se = _mean_se([r["ensemble"] for r in both])
                 ppo_mean, ppo_se = _mean_se([ppo[r["seed"]] for r in both])
                 d, se = mean - ppo_mean, math.hypot(se, ppo_se)
-                verdict = "ahead" if d > 2 * se else "behind" if d < -2 * se else "level"
+                verdict = (
+                    "n/a (one seed)"  # no standard error: no verdict
+                    if len(both) < 2
+                    else "ahead"
+                    if d > 2 * se
+                    else "behind"
+                    if d < -2 * se
+                    else "level"
+                )
                 gaps = " / ".join(f"{r['ensemble'] - r['best_member']:+.0f}" for r in sel)
                 held = [held_out_gap(r) for r in sel]
                 if None in held:
