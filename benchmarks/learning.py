@@ -1362,6 +1362,16 @@ def _mean_se(xs):
     return m, se
 
 
+def _difference(xa, xb):
+    """d = mean(xa) - mean(xb) and its standard error as a difference of two independent
+    means, sqrt(se_a^2 + se_b^2), with the sign of d where |d| > 2 SE (0 otherwise, and
+    0 with fewer than two values a side: no standard error)."""
+    (ma, sa), (mb, sb) = _mean_se(xa), _mean_se(xb)
+    d, se = ma - mb, math.hypot(sa, sb)
+    sign = 0 if min(len(xa), len(xb)) < 2 or abs(d) <= 2 * se else (1 if d > 0 else -1)
+    return ma, mb, d, se, sign
+
+
 def member_keys(ep: dict) -> list:
     """The members' keys of a row's per-episode returns, in member order."""
     return sorted((k for k in ep if k.startswith("member_")), key=lambda k: int(k[7:]))
@@ -1479,18 +1489,10 @@ def pooled_table(rows, phase: str) -> str:
                 cells += ["1" if is_ppo else "n/a", "n/a", "n/a", "n/a", "n/a"]
             else:
                 both = [r for r in sel if r["seed"] in ppo]
-                mean, se = _mean_se([r["ensemble"] for r in both])
-                ppo_mean, ppo_se = _mean_se([ppo[r["seed"]] for r in both])
-                d, se = mean - ppo_mean, math.hypot(se, ppo_se)
-                verdict = (
-                    "n/a (one seed)"  # no standard error: no verdict
-                    if len(both) < 2
-                    else "ahead"
-                    if d > 2 * se
-                    else "behind"
-                    if d < -2 * se
-                    else "level"
+                mean, ppo_mean, d, se, sign = _difference(
+                    [r["ensemble"] for r in both], [ppo[r["seed"]] for r in both]
                 )
+                verdict = "n/a (one seed)" if len(both) < 2 else ("level", "ahead", "behind")[sign]
                 gaps = " / ".join(f"{r['ensemble'] - r['best_member']:+.0f}" for r in sel)
                 held = [held_out_gap(r) for r in sel]
                 if None in held:
@@ -1538,9 +1540,8 @@ def contrast_table(rows, phase: str) -> str:
             seeds = sorted(set(xa) & set(xb))
             if len(seeds) < 2:
                 continue
-            (ma, sa), (mb, sb) = _mean_se([xa[s] for s in seeds]), _mean_se([xb[s] for s in seeds])
-            d, se = ma - mb, math.hypot(sa, sb)
-            verdict = f"{a} ahead" if d > 2 * se else f"{b} ahead" if d < -2 * se else "not shown"
+            ma, mb, d, se, sign = _difference([xa[s] for s in seeds], [xb[s] for s in seeds])
+            verdict = ("not shown", f"{a} ahead", f"{b} ahead")[sign]
             cells = [
                 "/".join(map(str, seeds)),
                 " / ".join(f"{xa[s]:.0f}" for s in seeds) + f" ({ma:.0f})",
@@ -1653,6 +1654,17 @@ def report(args) -> str:
     return text
 
 
+def _long_snapshots():
+    """``(phase, name, snapshot)`` of every committed experiment (``SNAPSHOT``) of a phase
+    of at least ``CONFIRMATION_STEPS``, in phase and name order."""
+    for phase, spec in PHASES.items():
+        if spec["steps"] < CONFIRMATION_STEPS:
+            continue
+        for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "*.json"))):
+            with open(path) as f:
+                yield phase, os.path.basename(path)[:-5], json.load(f)
+
+
 def reached_table(threshold: float) -> str:
     """A diagnostic of the committed curves (``SNAPSHOT``; snapshot first): per env and
     variant, over every trial of a phase of at least ``CONFIRMATION_STEPS``, how many
@@ -1661,20 +1673,13 @@ def reached_table(threshold: float) -> str:
     others first did. Written for Walker2d's plateau (docs/learning.md, round 18): a run
     whose return stays below about 2100 and never learns to walk."""
     found = collections.defaultdict(list)
-    for phase, spec in PHASES.items():
-        if spec["steps"] < CONFIRMATION_STEPS:
-            continue
-        for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "*.json"))):
-            with open(path) as f:
-                snap = json.load(f)
-            r = snap["rows"][0]
-            for curve in snap["curves"].values():
-                pairs = [
-                    (s, x) for s, x in zip(curve["steps"], curve["train_return"]) if x is not None
-                ]
-                first = next((s for s, x in pairs if x >= threshold), None)
-                best = max(x for _, x in pairs)
-                found[(r["env"], r["preset"])].append((r["seed"], first, best))
+    for _, _, snap in _long_snapshots():
+        r = snap["rows"][0]
+        for curve in snap["curves"].values():
+            pairs = [(s, x) for s, x in zip(curve["steps"], curve["train_return"]) if x is not None]
+            first = next((s for s, x in pairs if x >= threshold), None)
+            best = max(x for _, x in pairs)
+            found[(r["env"], r["preset"])].append((r["seed"], first, best))
     out = [
         f"| env | variant | trials | never reached {threshold:.0f} (seed: max) "
         "| the others: median env steps to reach it |",
@@ -1704,25 +1709,18 @@ def final_std_table() -> str:
     import numpy as np
 
     found = collections.defaultdict(list)
-    for phase, spec in PHASES.items():
-        if spec["steps"] < CONFIRMATION_STEPS:
+    for phase, name, snap in _long_snapshots():
+        if not os.path.exists(_final_archive(phase, name)):
             continue
-        for path in sorted(glob.glob(os.path.join(SNAPSHOT, phase, "*.json"))):
-            name = os.path.basename(path)[:-5]
-            if not os.path.exists(_final_archive(phase, name)):
-                continue
-            with open(path) as f:
-                r = json.load(f)["rows"][0]
-            with tarfile.open(_final_archive(phase, name)) as tar:
-                member = next(
-                    m
-                    for m in tar.getmembers()
-                    if m.name.endswith("default_policy/module_state.pkl")
-                )
-                state = pickle.load(tar.extractfile(member))
-            log_std = np.asarray(state["log_std"] if "log_std" in state else state["pi.log_std"])
-            score = r["policy"] if r["algo"] == "PPO" else r["ensemble"]
-            found[(r["env"], r["preset"])].append((r["seed"], float(np.exp(log_std).mean()), score))
+        r = snap["rows"][0]
+        with tarfile.open(_final_archive(phase, name)) as tar:
+            member = next(
+                m for m in tar.getmembers() if m.name.endswith("default_policy/module_state.pkl")
+            )
+            state = pickle.load(tar.extractfile(member))
+        log_std = np.asarray(state["log_std"] if "log_std" in state else state["pi.log_std"])
+        score = r["policy"] if r["algo"] == "PPO" else r["ensemble"]
+        found[(r["env"], r["preset"])].append((r["seed"], float(np.exp(log_std).mean()), score))
     out = [
         "| env | variant | trials | final std per seed (score) | mean std | min - max |",
         "|" + " --- |" * 6,
