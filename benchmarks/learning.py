@@ -353,6 +353,19 @@ def _variants():
         "DEPO",
         {**v["depo-default-clipnet-k1"][1], "kl_target_schedule": None},
     )
+    # Round 20 (pilots, docs/learning.md): K = 1 with one more of PPO's settings each,
+    # to find what makes one member's std fall. (c) one global-norm clip over actor and
+    # critic, as PPO's (the critic's gradient then shrinks the actor's step); (d) PPO's
+    # clipped surrogate (Eq. 5) instead of the two-side clip (Eq. 18), which keeps a
+    # gradient on negative-advantage rows down to ratio 0 where PPO's stops at 1 - eps.
+    v["depo-default-clipnet-k1-clipmember"] = (
+        "DEPO",
+        {**v["depo-default-clipnet-k1"][1], "grad_clip_scope": "member"},
+    )
+    v["depo-default-clipnet-k1-ppoclip"] = (
+        "DEPO",
+        {**v["depo-default-clipnet-k1"][1], "use_two_side_clip": False},
+    )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -522,6 +535,10 @@ PHASES = {
             "depo-default-clipnet-k1",
             # Added 2026-12-23 (round 19, a pilot): K = 1 without the kl_target schedule.
             "depo-default-clipnet-k1-nokltsched",
+            # Added 2026-12-23 (round 20, pilots): K = 1 with PPO's clip scope, or with
+            # PPO's surrogate.
+            "depo-default-clipnet-k1-clipmember",
+            "depo-default-clipnet-k1-ppoclip",
         ),
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",
