@@ -1752,6 +1752,41 @@ def final_std_table() -> str:
     return "\n".join(out)
 
 
+def std_curve_table(every: int = 50) -> str:
+    """A diagnostic of the committed curves (``SNAPSHOT``): per trial of the >=
+    ``CONFIRMATION_STEPS`` phases that logged ``action_std`` (the learner's mean
+    exp(log_std) over action dimensions and members, from round 19 on), the std at
+    iterations 1, 1 + ``every``, ... and the last (every 100k env steps at
+    ``every=50``). Written for rounds 19-20 (docs/learning.md): when one member's
+    exploration noise falls."""
+    rows = []
+    for _, _, snap in _long_snapshots():
+        r = snap["rows"][0]
+        for curve in snap["curves"].values():
+            stds = curve.get("action_std")
+            if not stds or all(x is None for x in stds):
+                continue
+            picks = sorted({*range(0, len(stds), every), len(stds) - 1})
+            rows.append(
+                (
+                    r["env"],
+                    r["preset"],
+                    r["seed"],
+                    " / ".join("n/a" if stds[i] is None else f"{stds[i]:.3f}" for i in picks),
+                    f"{curve['steps'][picks[-1]] / 1000:.0f}k",
+                )
+            )
+    out = [
+        f"| env | variant | seed | action_std at iterations 1, {1 + every}, ... and the last "
+        "| last at |",
+        "|" + " --- |" * 5,
+    ]
+    out += [
+        f"| {env} | {v} | {seed} | {cells} | {last} |" for env, v, seed, cells, last in sorted(rows)
+    ]
+    return "\n".join(out)
+
+
 TABLES_BEGIN, TABLES_END = "<!-- tables: benchmarks/learning.py --report -->", "<!-- /tables -->"
 
 
@@ -1902,6 +1937,12 @@ def main(argv=None):
         "checkpoint's exploration noise (mean exp(log_std)) beside its score; train nothing",
     )
     p.add_argument(
+        "--std-curve",
+        action="store_true",
+        help="print, per trial of the >= 1M-step phases that logged action_std, the "
+        "exploration noise every 50 iterations of training; train nothing",
+    )
+    p.add_argument(
         "--plot", action="store_true", help="with --report: also draw docs/learning_{env}.png"
     )
     p.add_argument(
@@ -1965,6 +2006,9 @@ def main(argv=None):
         return 0
     if args.final_std:
         print(final_std_table())
+        return 0
+    if args.std_curve:
+        print(std_curve_table())
         return 0
     if args.reached is not None:
         print(reached_table(args.reached))
