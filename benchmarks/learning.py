@@ -366,6 +366,11 @@ def _variants():
         "DEPO",
         {**v["depo-default-clipnet-k1"][1], "use_two_side_clip": False},
     )
+    # Round 20's fallback pilot: both of PPO's settings at once.
+    v["depo-default-clipnet-k1-clipmember-ppoclip"] = (
+        "DEPO",
+        {**v["depo-default-clipnet-k1-clipmember"][1], "use_two_side_clip": False},
+    )
     # The precision A/B (issue: learner speed): the defaults under bf16 autocast.
     v["depo-bf16"] = ("DEPO", {**default, "learner_precision": "bf16"})
     v["ppo"] = ("PPO", dict(PPO_BASE))
@@ -539,6 +544,7 @@ PHASES = {
             # PPO's surrogate.
             "depo-default-clipnet-k1-clipmember",
             "depo-default-clipnet-k1-ppoclip",
+            "depo-default-clipnet-k1-clipmember-ppoclip",
         ),
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",
