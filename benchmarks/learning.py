@@ -392,6 +392,10 @@ def _variants():
     v["ppo-lranneal"] = ("PPO", {**PPO_BASE, "lr": annealed})
     v["ppo-retscale"] = ("PPO", {**PPO_BASE, "return_scaling": True})
     v["ippo"] = ("IPPO", dict(PPO_BASE))
+    # Round 20's last pilot: IPPO with one member on PPO's 5 env copies, i.e. DEPO's code
+    # with every one of PPO's settings (PPO's surrogate, one clip per member, PPO's KL
+    # rule and constant target, nothing shared): does it keep PPO's exploration noise?
+    v["ippo-k1"] = ("IPPO", {**PPO_BASE, "num_policies": 1, "num_envs_per_env_runner": 5})
     return v
 
 
@@ -545,6 +549,7 @@ PHASES = {
             "depo-default-clipnet-k1-clipmember",
             "depo-default-clipnet-k1-ppoclip",
             "depo-default-clipnet-k1-clipmember-ppoclip",
+            "ippo-k1",
         ),
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",
