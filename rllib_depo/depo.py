@@ -541,7 +541,12 @@ class DEPOConfig(PPOConfig):
                 coefficient it drives can grow and hardly shrink (the learning
                 study: 1.1-2.6 at 1M steps for DEPOConfig()'s members, where PPO
                 on the same settings sat at 0.05-0.3 at 300k).
-                The penalty still measures ``kl_reference``'s KL.
+                The penalty still measures ``kl_reference``'s KL. Either KL is
+                read as its mean over the iteration's minibatches; RLlib's PPO
+                reads the KL of its last minibatch (``MetricsLogger.peek`` of a
+                window-1 stat), which after the epochs is near the whole step's
+                KL, so at one ``kl_target`` the rule here allows a larger step
+                (docs/learning.md, round 20).
             kl_target_schedule: ``kl_target`` as a function of the env steps
                 sampled so far, in RLlib's schedule format (as ``lr`` takes it):
                 ``[[0, 0.1], [500_000, 0.01]]`` moves the target linearly from 0.1

@@ -631,7 +631,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             module = self.module[module_id].unwrapped()
             config = self.config.get_config_for_module(module_id)
             names = sorted(iteration.sums)
-            # Means over minibatches (and learners): metric name -> (K,) numpy.
+            # Means over minibatches (and learners): metric name -> (K,) numpy. The KL
+            # rule below reads that mean; RLlib's PPO reads its last minibatch's KL.
             stacked = torch.stack([iteration.sums[n] for n in names]) / iteration.minibatches
             values = dict(zip(names, self._average_across_learners(stacked).cpu().numpy()))
             logged = {}
