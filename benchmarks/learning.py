@@ -356,8 +356,9 @@ def _variants():
     # Round 20 (pilots, docs/learning.md): K = 1 with one more of PPO's settings each,
     # to find what makes one member's std fall. (c) one global-norm clip over actor and
     # critic, as PPO's (the critic's gradient then shrinks the actor's step); (d) PPO's
-    # clipped surrogate (Eq. 5) instead of the two-side clip (Eq. 18), which keeps a
-    # gradient on negative-advantage rows down to ratio 0 where PPO's stops at 1 - eps.
+    # clipped surrogate (Eq. 5) instead of the two-side clip (Eq. 18), which on
+    # negative-advantage rows keeps a gradient down to ratio 0 where PPO's stops at
+    # 1 - eps, and has none above 1 + eps where PPO's keeps one.
     v["depo-default-clipnet-k1-clipmember"] = (
         "DEPO",
         {**v["depo-default-clipnet-k1"][1], "grad_clip_scope": "member"},

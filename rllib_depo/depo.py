@@ -545,8 +545,8 @@ class DEPOConfig(PPOConfig):
                 read as its mean over the iteration's minibatches; RLlib's PPO
                 reads the KL of its last minibatch (``MetricsLogger.peek`` of a
                 window-1 stat), which after the epochs is near the whole step's
-                KL, so at one ``kl_target`` the rule here allows a larger step
-                (docs/learning.md, round 20).
+                KL, so at one ``kl_target`` the rule here can allow a larger step
+                (docs/learning.md, round 20; its effect is untested).
             kl_target_schedule: ``kl_target`` as a function of the env steps
                 sampled so far, in RLlib's schedule format (as ``lr`` takes it):
                 ``[[0, 0.1], [500_000, 0.01]]`` moves the target linearly from 0.1
