@@ -397,6 +397,19 @@ def _variants():
     # with every one of PPO's settings (PPO's surrogate, one clip per member, PPO's KL
     # rule and constant target, nothing shared): does it keep PPO's exploration noise?
     v["ippo-k1"] = ("IPPO", {**PPO_BASE, "num_policies": 1, "num_envs_per_env_runner": 5})
+    # Round 21 (pilots, docs/learning.md): candidate (e), PPO's KL rule reading the last
+    # minibatch's KL as RLlib's PPO does (kl_window="last") instead of the mean over the
+    # iteration's minibatches: for ippo-k1 (then DEPO's code with RLlib PPO's rule as
+    # RLlib has it), for K = 1 and for DEPOConfig() (K = 5).
+    v["ippo-k1-kllast"] = ("IPPO", {**v["ippo-k1"][1], "kl_window": "last"})
+    v["depo-default-clipnet-k1-kllast"] = (
+        "DEPO",
+        {**v["depo-default-clipnet-k1"][1], "kl_window": "last"},
+    )
+    v["depo-default-clipnet-kllast"] = (
+        "DEPO",
+        {**v["depo-default-clipnet"][1], "kl_window": "last"},
+    )
     return v
 
 
@@ -551,6 +564,10 @@ PHASES = {
             "depo-default-clipnet-k1-ppoclip",
             "depo-default-clipnet-k1-clipmember-ppoclip",
             "ippo-k1",
+            # Added 2026-12-23 (round 21, pilots): the KL rule on the last minibatch's KL.
+            "ippo-k1-kllast",
+            "depo-default-clipnet-k1-kllast",
+            "depo-default-clipnet-kllast",
         ),
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",

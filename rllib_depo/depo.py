@@ -54,6 +54,7 @@ from rllib_depo.names import (
     GRAD_CLIP_SCOPES,
     KL_ADAPTATIONS,
     KL_REFERENCES,
+    KL_WINDOWS,
     LEARNER_PRECISIONS,
     OBSERVATION_FILTERS,
     REMOTE_RESUME_STATE_KEY,
@@ -93,6 +94,9 @@ DEFAULT_TRAINING = {
     "tau": 0.005,
     "kl_reference": "behaviour",
     "kl_adaptation": "own_step",  # the study's round 7 (docs/learning.md)
+    # The KL rule reads the mean over the iteration's minibatches; RLlib's PPO reads the
+    # last one's ("last"; the study's round 21 tests it).
+    "kl_window": "mean",
     # The study's round 9: kl_target 0.1 falling linearly to 0.01 over the first 500k
     # env steps, then 0.01 (`kl_target_schedule`; setting kl_target alone clears it).
     "kl_target_schedule": [[0, 0.1], [500_000, 0.01]],
@@ -465,6 +469,7 @@ class DEPOConfig(PPOConfig):
         use_value_replay: Optional[bool] = NotProvided,
         kl_reference: Optional[str] = NotProvided,
         kl_adaptation: Optional[str] = NotProvided,
+        kl_window: Optional[str] = NotProvided,
         kl_target_schedule: Optional[List[List[float]]] = NotProvided,
         bounded_diversity: Optional[bool] = NotProvided,
         grad_clip_scope: Optional[str] = NotProvided,
@@ -541,12 +546,18 @@ class DEPOConfig(PPOConfig):
                 coefficient it drives can grow and hardly shrink (the learning
                 study: 1.1-2.6 at 1M steps for DEPOConfig()'s members, where PPO
                 on the same settings sat at 0.05-0.3 at 300k).
-                The penalty still measures ``kl_reference``'s KL. Either KL is
-                read as its mean over the iteration's minibatches; RLlib's PPO
-                reads the KL of its last minibatch (``MetricsLogger.peek`` of a
-                window-1 stat), which after the epochs is near the whole step's
-                KL, so at one ``kl_target`` the rule here can allow a larger step
-                (docs/learning.md, round 20; its effect is untested).
+                The penalty still measures ``kl_reference``'s KL. Which of the
+                iteration's minibatches the rule reads is ``kl_window``.
+            kl_window: Which minibatches' KL (``kl_adaptation``'s) PPO's adaptive
+                rule reads, once per iteration. "mean" (default): the mean over all
+                of the iteration's minibatches, early ones (near the old policy)
+                included. "last": the KL of the iteration's last minibatch, as
+                RLlib's PPO reads it (``MetricsLogger.peek`` of a window-1 stat);
+                after the epochs that is near the whole step's KL, and as a
+                member moves from its old policy over the epochs it is typically
+                above the mean, so at one ``kl_target`` "last" holds a member to a
+                smaller step (docs/learning.md, rounds 20 and 21). With several
+                learners each reads the mean over learners of the chosen KL.
             kl_target_schedule: ``kl_target`` as a function of the env steps
                 sampled so far, in RLlib's schedule format (as ``lr`` takes it):
                 ``[[0, 0.1], [500_000, 0.01]]`` moves the target linearly from 0.1
@@ -631,6 +642,7 @@ class DEPOConfig(PPOConfig):
             ("use_value_replay", use_value_replay),
             ("kl_reference", kl_reference),
             ("kl_adaptation", kl_adaptation),
+            ("kl_window", kl_window),
             ("kl_target_schedule", kl_target_schedule),
             ("bounded_diversity", bounded_diversity),
             ("grad_clip_scope", grad_clip_scope),
@@ -812,6 +824,12 @@ class DEPOConfig(PPOConfig):
                 f"kl_adaptation={self.kl_adaptation!r} is unknown: use 'penalty' (adapt kl_coeff "
                 "on the KL the penalty measures, the paper's) or 'own_step' (on KL(pi_k_old || "
                 "pi_k), each member's own step this iteration)."
+            )
+        if self.kl_window not in KL_WINDOWS:
+            self._value_error(
+                f"kl_window={self.kl_window!r} is unknown: use 'mean' (the KL rule reads the "
+                "mean KL over the iteration's minibatches) or 'last' (the last minibatch's KL, "
+                "as RLlib's PPO reads it)."
             )
         self._validate_kl_target()
         if self.grad_clip_scope not in GRAD_CLIP_SCOPES:

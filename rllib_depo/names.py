@@ -26,6 +26,10 @@ KL_COEFF = "kl_coeff"
 # The KL target PPO's rule adapted every member's kl_coeff against this iteration:
 # logged (once, no member prefix) where ``kl_target_schedule`` is set.
 KL_TARGET = "kl_target"
+# The KL PPO's rule read for member k this iteration (``kl_adaptation``'s KL, its mean
+# over the minibatches or, with ``kl_window="last"``, the last minibatch's): logged
+# per member where ``use_kl_loss``.
+KL_SIGNAL = "kl_signal"
 # Diagnostics, measured once per iteration before the update on every row:
 # (1/K) sum_i ||mu_k(s) - mu_i(s)||^2 against the *current* members (how far apart
 # the ensemble is, unlike the diversity reward, which is against delayed targets),
@@ -137,6 +141,8 @@ DEFAULT_EVALUATION_POLICIES = (MEMBERS, ENSEMBLE_EVAL)
 FUSIONS = ("bisector", "extra_loss", "adaptive_bisector")
 KL_REFERENCES = ("behaviour", "own")
 KL_ADAPTATIONS = ("penalty", "own_step")
+# Which minibatches' KL the adaptive rule reads: their mean, or the last one (RLlib's PPO).
+KL_WINDOWS = ("mean", "last")
 GRAD_CLIP_SCOPES = ("member", "network")
 OBSERVATION_FILTERS = ("NoFilter", "MeanStdFilter")
 LEARNER_PRECISIONS = ("fp32", "bf16")

@@ -25,6 +25,7 @@ from rllib_depo.names import (
     DIV_REWARDS,
     DVN_GRAD_NORM,
     KL,
+    KL_SIGNAL,
     KL_TARGET,
     MEANS_OUT_OF_BOUNDS,
     MEMBER_SPREAD,
@@ -222,6 +223,70 @@ def test_kl_coefficient_follows_ppos_rule_on_the_chosen_kl(adaptation):
     coeffs = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].detach().numpy()
     np.testing.assert_allclose(coeffs, expected, rtol=1e-6)
     np.testing.assert_allclose(per_member("kl_coeff"), expected, rtol=1e-6)
+
+
+# ---- kl_window -------------------------------------------------------------------
+
+
+def test_kl_window_last_reads_the_last_minibatchs_kl_as_rllibs_ppo():
+    """kl_window="last": PPO's rule reads the KL of the iteration's last minibatch
+    (RLlib's PPO: ``peek`` of a window-1 stat), "mean" the mean over its minibatches.
+    Three epochs of one full-batch minibatch: the rule's own-step KLs are 0 (no step
+    yet), L2 and L3. Reference for L3: numpy's KL(pi_k_old || pi_k) on the batch, with
+    pi_k after two updates of a twin learner. kl_target = max_k L3 / 2.5 puts that
+    member's L3 above twice the target and its mean (0 + L2 + L3) / 3 below, so
+    reading either for the other gives another factor."""
+    c0 = 0.5
+    _, base, _, episodes = build(kl_adaptation="own_step", kl_coeff=c0)
+    start = base.get_state()
+    batch = connector_batch(base, episodes)
+    obs = batch[Columns.OBS].double().numpy()
+    valid = batch[Columns.LOSS_MASK].numpy().astype(bool)
+    rows = len(obs)  # one minibatch of every row (with the episodes' bootstrap rows)
+    module = module_of(base)
+    old_mu, old_ls = all_means(module, obs), module.log_std.detach().double().numpy()
+    base.update(episodes=copy.deepcopy(episodes), num_epochs=2, minibatch_size=rows)
+    new_mu, new_ls = all_means(module, obs), module.log_std.detach().double().numpy()
+    last = numpy_kl(old_mu, old_ls[:, None], new_mu, new_ls[:, None])[:, valid].mean(1)
+    target = float(last.max()) / 2.5
+
+    def run(window):
+        cfg = small_depo_config(
+            env=ENV, k=K, kl_adaptation="own_step", kl_coeff=c0, kl_target=target, kl_window=window
+        )
+        learner = cfg.build_learner(env=gym.make(ENV))
+        learner.set_state(start)
+        logged = learner.update(
+            episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows
+        )[DEFAULT_MODULE_ID]
+        signal, step_kl = (
+            np.array([float(logged[f"member_{k}/{name}"].peek()) for k in range(K)])
+            for name in (KL_SIGNAL, STEP_KL)
+        )
+        return signal, step_kl, learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].numpy()
+
+    def rule(kl):
+        return c0 * np.where(kl > 2 * target, 1.5, np.where(kl < target / 2, 0.5, 1.0))
+
+    signal, mean_kl, coeffs = run("last")
+    np.testing.assert_allclose(signal, last, rtol=1e-3)
+    assert (rule(last) != rule(mean_kl)).any()  # the two windows give other factors
+    np.testing.assert_allclose(coeffs, rule(last), rtol=1e-6)
+    signal, mean_twin, coeffs = run("mean")
+    np.testing.assert_allclose(mean_twin, mean_kl, rtol=1e-5)  # the same three steps
+    np.testing.assert_allclose(signal, mean_kl, rtol=1e-6)
+    np.testing.assert_allclose(coeffs, rule(mean_kl), rtol=1e-6)
+
+
+def test_kl_window_defaults_to_the_mean_and_survives_the_config_round_trips():
+    assert DEPOConfig().kl_window == "mean"
+    assert DEPOConfig.paper().kl_window == "mean"
+    assert IPPOConfig().kl_window == "mean"
+    assert DEPOConfig.from_dict({"kl_window": "last"}).kl_window == "last"
+    state = DEPOConfig().environment(ENV).training(kl_window="last").get_state()
+    assert DEPOConfig.from_state(dict(state)).kl_window == "last"
+    old = {k: v for k, v in state.items() if k != "kl_window"}
+    assert DEPOConfig.from_state(old).kl_window == "mean"  # saved before the setting
 
 
 # ---- kl_target_schedule ------------------------------------------------------------
@@ -623,6 +688,7 @@ def test_evaluation_runners_get_the_training_filter_statistics(
     [
         ({"kl_reference": "behavior"}, "kl_reference='behavior' is unknown"),
         ({"kl_adaptation": "step"}, "kl_adaptation='step' is unknown"),
+        ({"kl_window": "first"}, "kl_window='first' is unknown"),
         ({"grad_clip_scope": "actor"}, "grad_clip_scope='actor' is unknown"),
         ({"bounded_diversity": "yes"}, "bounded_diversity='yes' must be True or False"),
     ],

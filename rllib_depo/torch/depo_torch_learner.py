@@ -55,6 +55,7 @@ from rllib_depo.names import (
     DVN_VALUES,
     KL,
     KL_COEFF,
+    KL_SIGNAL,
     KL_TARGET,
     LEARNER_METRICS,
     LOG_STD,
@@ -147,9 +148,11 @@ class _Minibatch:
 
 @dataclass
 class _Iteration:
-    """Per-member statistics summed over an iteration's minibatches (metric name -> (K,))."""
+    """Per-member statistics summed over an iteration's minibatches (metric name -> (K,)),
+    and the last minibatch's (``kl_window="last"``)."""
 
     sums: Dict[str, TensorType] = field(default_factory=dict)
+    last: Dict[str, TensorType] = field(default_factory=dict)
     minibatches: int = 0
     skipped: Optional[TensorType] = None  # (K,) minibatch steps each member skipped
 
@@ -157,6 +160,7 @@ class _Iteration:
         for name, value in stats.items():
             value = value.detach()
             self.sums[name] = self.sums[name] + value if name in self.sums else value.clone()
+            self.last[name] = value
 
 
 def own_rows_index(member: torch.Tensor, num_policies: int):
@@ -631,21 +635,28 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             module = self.module[module_id].unwrapped()
             config = self.config.get_config_for_module(module_id)
             names = sorted(iteration.sums)
-            # Means over minibatches (and learners): metric name -> (K,) numpy. The KL
-            # rule below reads that mean; RLlib's PPO reads its last minibatch's KL.
+            # Means over minibatches (and learners): metric name -> (K,) numpy.
             stacked = torch.stack([iteration.sums[n] for n in names]) / iteration.minibatches
             values = dict(zip(names, self._average_across_learners(stacked).cpu().numpy()))
             logged = {}
             if config.use_kl_loss:
                 # PPO's rule reads the penalty's KL, or ("own_step") member k's own step,
-                # against this iteration's kl_target (kl_target_schedule, if set).
+                # against this iteration's kl_target (kl_target_schedule, if set): its
+                # mean over the minibatches, or (kl_window="last") the last one's.
                 signal = STEP_KL if config.kl_adaptation == "own_step" else KL
+                kl = (
+                    self._average_across_learners(iteration.last[signal].clone()).cpu().numpy()
+                    if config.kl_window == "last"
+                    else values[signal]
+                )
                 kl_target = kl_target_now(config, timesteps)
                 self._update_module_kl_coeff(
-                    module_id=module_id, config=config, kl_loss=values[signal], kl_target=kl_target
+                    module_id=module_id, config=config, kl_loss=kl, kl_target=kl_target
                 )
                 if config.kl_target_schedule is not None:
                     logged[KL_TARGET] = kl_target
+                for k, v in enumerate(kl):
+                    logged[member_key(k, KL_SIGNAL)] = float(v)
             # Delayed-update targets, Eq. 21, once per iteration.
             if config.use_diversity and config.use_delayed_update:
                 objectives.polyak_update(
