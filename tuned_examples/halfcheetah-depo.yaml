@@ -30,6 +30,7 @@ halfcheetah-depo:
     tau: 0.005
     kl_reference: behaviour
     kl_adaptation: own_step
+    kl_window: mean
     kl_target_schedule: [[0, 0.1], [500000, 0.01]]
     grad_clip_scope: network
     use_dvn: true
