@@ -553,10 +553,10 @@ class DEPOConfig(PPOConfig):
                 of the iteration's minibatches, early ones (near the old policy)
                 included. "last": the KL of the iteration's last minibatch, as
                 RLlib's PPO reads it (``MetricsLogger.peek`` of a window-1 stat);
-                after the epochs that is near the whole step's KL, and as a
-                member moves from its old policy over the epochs it is typically
-                above the mean, so at one ``kl_target`` "last" holds a member to a
-                smaller step (docs/learning.md, rounds 20 and 21). With several
+                after the epochs that is near the whole step's KL; in the learning
+                study's one-member pilot (docs/learning.md, round 21) it was above the
+                mean in 86-96% of iterations, so at one ``kl_target`` "last" held that
+                member to a smaller step. With several
                 learners each reads the mean over learners of the chosen KL.
             kl_target_schedule: ``kl_target`` as a function of the env steps
                 sampled so far, in RLlib's schedule format (as ``lr`` takes it):

@@ -25,7 +25,7 @@ from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.evaluation.postprocessing import Postprocessing
 
 from rllib_depo import IPPOConfig, ppo_config_like
-from rllib_depo.names import KL, KL_SIGNAL
+from rllib_depo.names import KL_SIGNAL
 
 ENV = "Hopper-v5"
 BATCH = 300
@@ -179,42 +179,105 @@ class _RLlibAdvantages:
         return out
 
 
+def _rule(c0, kl, target):
+    """PPO's adaptive rule (RLlib's `_update_module_kl_coeff`), by hand."""
+    return c0 * (1.5 if kl > 2 * target else 0.5 if kl < target / 2 else 1.0)
+
+
 @pytest.mark.parametrize("kl_window", ["last", "mean"])
 def test_updates_match_rllibs_ppo_learner(kl_window):
     """Whole `update` calls, three epochs of one minibatch of every row, RLlib's
-    advantages in both: the weights after them match RLlib's PPO (the gradient clip
-    and Adam included). The KL PPO's rule read is RLlib's (its logged ``mean_kl_loss``,
-    the last minibatch's) where ``kl_window="last"``, and with it the coefficient;
-    with "mean" it is the mean over the three minibatches, which differs."""
-    _, depo, ppo, episodes = _learners(kl_window=kl_window)
-    bp = connector_batch(ppo, episodes)
+    advantages in both: each weight moves as in RLlib's PPO (the gradient clip and
+    Adam included). The KL PPO's rule reads, against references from RLlib's PPO
+    alone (its logged ``mean_kl_loss`` is the last minibatch's KL; twins updated for
+    1, 2 and 3 epochs give the KL of minibatches 1, 2 and 3): "last" reads minibatch
+    3's, "mean" the mean of the three. ``kl_target`` is set between the two, so the
+    coefficient agrees with RLlib's under "last" and not under "mean"."""
+    cfg, depo0, ppo0, episodes = _learners()
+    depo_state, ppo_state = depo0.get_state(), ppo0.get_state()
+    bp = connector_batch(ppo0, episodes)
     rows = len(bp[Columns.OBS])
+    c0 = cfg.kl_coeff
+
+    def ppo_run(config, epochs):
+        learner = ppo_config_like(config).build_learner(env=gym.make(ENV))
+        learner.set_state(ppo_state)
+        logged = learner.update(
+            episodes=copy.deepcopy(episodes), num_epochs=epochs, minibatch_size=rows
+        )[DEFAULT_MODULE_ID]
+        return learner, float(logged["mean_kl_loss"].peek())
+
+    kls = [ppo_run(cfg, epochs)[1] for epochs in (1, 2, 3)]
+    last, mean = kls[2], float(np.mean(kls))
+    assert abs(last - mean) > 0.01 * last  # the two windows read different KLs
+    target = (last + mean) / 4  # 2 * target lies between them
+    assert _rule(c0, last, target) != _rule(c0, mean, target)
+    cfg = small_depo_config(
+        env=ENV, k=1, batch=BATCH, config_cls=IPPOConfig, kl_window=kl_window, kl_target=target
+    )
+    ppo, rllib_kl = ppo_run(cfg, 3)
+    assert rllib_kl == pytest.approx(last, rel=1e-6)
+    depo = cfg.build_learner(env=gym.make(ENV))
+    depo.set_state(depo_state)
     pipeline = depo._learner_connector.connectors
     original = pipeline[-1]
     pipeline[-1] = _RLlibAdvantages(original, bp[Postprocessing.ADVANTAGES])
     try:
-        logged_d = depo.update(episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows)[
+        logged = depo.update(episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows)[
             DEFAULT_MODULE_ID
         ]
     finally:
         pipeline[-1] = original
-    logged_p = ppo.update(episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows)[
-        DEFAULT_MODULE_ID
-    ]
     dm = depo.module[DEFAULT_MODULE_ID].unwrapped()
     pm = ppo.module[DEFAULT_MODULE_ID].unwrapped()
-    for d, p in _pairs(dm, pm):
-        np.testing.assert_allclose(
-            _as_ppo(d, p).detach().numpy(), p.detach().numpy(), rtol=1e-4, atol=1e-5
-        )
-    signal = float(logged_d[f"member_0/{KL_SIGNAL}"].peek())
-    rllib_kl = float(logged_p["mean_kl_loss"].peek())
-    mean_kl = float(logged_d[f"member_0/{KL}"].peek())
+    start = depo0.module[DEFAULT_MODULE_ID].unwrapped()
+    for (d, p), (d0, _) in zip(_pairs(dm, pm), _pairs(start, pm)):
+        moved_d = (_as_ppo(d, p) - _as_ppo(d0, p)).detach().numpy()
+        moved_p = (p - _as_ppo(d0, p)).detach().numpy()
+        assert np.abs(moved_p).max() > 0  # every weight moved
+        np.testing.assert_allclose(moved_d, moved_p, rtol=1e-3, atol=1e-3 * np.abs(moved_p).max())
+    signal = float(logged[f"member_0/{KL_SIGNAL}"].peek())
     coeff_d = float(depo.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID][0])
     coeff_p = float(ppo.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID])
-    if kl_window == "last":
-        assert signal == pytest.approx(rllib_kl, rel=1e-4)
-        assert coeff_d == pytest.approx(coeff_p, rel=1e-6)
+    assert coeff_p == pytest.approx(_rule(c0, last, target), rel=1e-6)
+    expected = last if kl_window == "last" else mean
+    assert signal == pytest.approx(expected, rel=1e-4)
+    assert coeff_d == pytest.approx(_rule(c0, expected, target), rel=1e-6)
+    assert (coeff_d == pytest.approx(coeff_p, rel=1e-6)) == (kl_window == "last")
+
+
+@pytest.mark.parametrize("setting", [{"use_two_side_clip": True}, {"grad_clip_scope": "network"}])
+def test_the_comparison_sees_another_surrogate_or_clip_scope(setting):
+    """The comparisons above can fail: with DEPO's two-side clip (Eq. 18) the
+    gradients differ from RLlib's PPO, and with separate actor / critic clips the
+    updated weights do."""
+    _, depo, ppo, episodes = _learners(**setting)
+    bd, bp = _same_batch(depo, ppo, episodes)
+    dm = depo.module[DEFAULT_MODULE_ID].unwrapped()
+    pm = ppo.module[DEFAULT_MODULE_ID].unwrapped()
+    pairs = _pairs(dm, pm)
+    if "use_two_side_clip" in setting:
+        grads_d = torch.autograd.grad(_depo_loss(depo, bd), [d for d, _ in pairs])
+        grads_p = torch.autograd.grad(_ppo_loss(ppo, bp), [p for _, p in pairs])
+        gap = max(
+            float((_as_ppo(gd, p) - gp).abs().max() / gp.abs().max())
+            for (_, p), gd, gp in zip(pairs, grads_d, grads_p)
+        )
     else:
-        assert signal == pytest.approx(mean_kl, rel=1e-6)
-        assert abs(signal - rllib_kl) > 0.01 * rllib_kl
+        rows = len(bp[Columns.OBS])
+        before = [p.detach().clone() for _, p in pairs]
+        pipeline = depo._learner_connector.connectors
+        original = pipeline[-1]
+        pipeline[-1] = _RLlibAdvantages(original, bp[Postprocessing.ADVANTAGES])
+        try:
+            depo.update(episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows)
+        finally:
+            pipeline[-1] = original
+        ppo.update(episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows)
+        # How far apart the two moves are, per weight, against RLlib's move.
+        with torch.no_grad():
+            gap = max(
+                float((_as_ppo(d, p) - p).abs().max() / (p - b).abs().max())
+                for (d, p), b in zip(_pairs(dm, pm), before)
+            )
+    assert gap > 1e-2  # ten times the tolerance of the comparisons above

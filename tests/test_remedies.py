@@ -232,8 +232,8 @@ def test_kl_window_last_reads_the_last_minibatchs_kl_as_rllibs_ppo():
     """kl_window="last": PPO's rule reads the KL of the iteration's last minibatch
     (RLlib's PPO: ``peek`` of a window-1 stat), "mean" the mean over its minibatches.
     Three epochs of one full-batch minibatch: the rule's own-step KLs are 0 (no step
-    yet), L2 and L3. Reference for L3: numpy's KL(pi_k_old || pi_k) on the batch, with
-    pi_k after two updates of a twin learner. kl_target = max_k L3 / 2.5 puts that
+    yet), L2 and L3. References: numpy's KL(pi_k_old || pi_k) on the batch, with pi_k
+    after one (L2) and two (L3) updates of twin learners. kl_target = max_k L3 / 2.5 puts that
     member's L3 above twice the target and its mean (0 + L2 + L3) / 3 below, so
     reading either for the other gives another factor."""
     c0 = 0.5
@@ -245,9 +245,20 @@ def test_kl_window_last_reads_the_last_minibatchs_kl_as_rllibs_ppo():
     rows = len(obs)  # one minibatch of every row (with the episodes' bootstrap rows)
     module = module_of(base)
     old_mu, old_ls = all_means(module, obs), module.log_std.detach().double().numpy()
-    base.update(episodes=copy.deepcopy(episodes), num_epochs=2, minibatch_size=rows)
-    new_mu, new_ls = all_means(module, obs), module.log_std.detach().double().numpy()
-    last = numpy_kl(old_mu, old_ls[:, None], new_mu, new_ls[:, None])[:, valid].mean(1)
+
+    def step_kl_after(epochs):
+        """numpy's KL(pi_k_old || pi_k) on the batch after ``epochs`` twin updates."""
+        twin = small_depo_config(env=ENV, k=K, kl_adaptation="own_step", kl_coeff=c0).build_learner(
+            env=gym.make(ENV)
+        )
+        twin.set_state(start)
+        twin.update(episodes=copy.deepcopy(episodes), num_epochs=epochs, minibatch_size=rows)
+        m = module_of(twin)
+        new_mu, new_ls = all_means(m, obs), m.log_std.detach().double().numpy()
+        return numpy_kl(old_mu, old_ls[:, None], new_mu, new_ls[:, None])[:, valid].mean(1)
+
+    second, last = step_kl_after(1), step_kl_after(2)
+    mean = (0.0 + second + last) / 3  # minibatch 1's own step is 0
     target = float(last.max()) / 2.5
 
     def run(window):
@@ -268,14 +279,13 @@ def test_kl_window_last_reads_the_last_minibatchs_kl_as_rllibs_ppo():
     def rule(kl):
         return c0 * np.where(kl > 2 * target, 1.5, np.where(kl < target / 2, 0.5, 1.0))
 
-    signal, mean_kl, coeffs = run("last")
-    np.testing.assert_allclose(signal, last, rtol=1e-3)
-    assert (rule(last) != rule(mean_kl)).any()  # the two windows give other factors
-    np.testing.assert_allclose(coeffs, rule(last), rtol=1e-6)
-    signal, mean_twin, coeffs = run("mean")
-    np.testing.assert_allclose(mean_twin, mean_kl, rtol=1e-5)  # the same three steps
-    np.testing.assert_allclose(signal, mean_kl, rtol=1e-6)
-    np.testing.assert_allclose(coeffs, rule(mean_kl), rtol=1e-6)
+    assert (rule(last) != rule(mean)).any()  # the two windows give other factors
+    for window, expected in (("last", last), ("mean", mean)):
+        signal, step_kl, coeffs = run(window)
+        # float32 KLs of order 1e-5: atol 1e-7 is 0.5% of the smallest
+        np.testing.assert_allclose(signal, expected, rtol=1e-3, atol=1e-7)
+        np.testing.assert_allclose(step_kl, mean, rtol=1e-3, atol=1e-7)  # logged: the mean
+        np.testing.assert_allclose(coeffs, rule(expected), rtol=1e-6)
 
 
 def test_kl_window_defaults_to_the_mean_and_survives_the_config_round_trips():
