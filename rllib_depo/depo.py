@@ -554,10 +554,10 @@ class DEPOConfig(PPOConfig):
                 included. "last": the KL of the iteration's last minibatch, as
                 RLlib's PPO reads it (``MetricsLogger.peek`` of a window-1 stat);
                 after the epochs that is near the whole step's KL; in the learning
-                study's one-member pilots (docs/learning.md, round 21) it was above the
-                mean in 67-96% of iterations, so at one ``kl_target`` "last" holds a
-                member to a smaller step. With several
-                learners each reads the mean over learners of the chosen KL.
+                study's one-member pilots (docs/learning.md, round 21) it was above
+                the mean in 67-96% of iterations, so at one ``kl_target`` "last"
+                holds a member to a smaller step. With several learners each reads
+                the mean over learners of the chosen KL.
             kl_target_schedule: ``kl_target`` as a function of the env steps
                 sampled so far, in RLlib's schedule format (as ``lr`` takes it):
                 ``[[0, 0.1], [500_000, 0.01]]`` moves the target linearly from 0.1
