@@ -179,6 +179,19 @@ class _RLlibAdvantages:
         return out
 
 
+def _depo_update(depo, episodes, advantages, epochs=3):
+    """DEPO's `update` on every row as one minibatch, with RLlib's ``advantages``."""
+    pipeline = depo._learner_connector.connectors
+    original = pipeline[-1]
+    pipeline[-1] = _RLlibAdvantages(original, advantages)
+    try:
+        return depo.update(
+            episodes=copy.deepcopy(episodes), num_epochs=epochs, minibatch_size=len(advantages)
+        )[DEFAULT_MODULE_ID]
+    finally:
+        pipeline[-1] = original
+
+
 def _rule(c0, kl, target):
     """PPO's adaptive rule (RLlib's `_update_module_kl_coeff`), by hand."""
     return c0 * (1.5 if kl > 2 * target else 0.5 if kl < target / 2 else 1.0)
@@ -219,15 +232,7 @@ def test_updates_match_rllibs_ppo_learner(kl_window):
     assert rllib_kl == pytest.approx(last, rel=1e-6)
     depo = cfg.build_learner(env=gym.make(ENV))
     depo.set_state(depo_state)
-    pipeline = depo._learner_connector.connectors
-    original = pipeline[-1]
-    pipeline[-1] = _RLlibAdvantages(original, bp[Postprocessing.ADVANTAGES])
-    try:
-        logged = depo.update(episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows)[
-            DEFAULT_MODULE_ID
-        ]
-    finally:
-        pipeline[-1] = original
+    logged = _depo_update(depo, episodes, bp[Postprocessing.ADVANTAGES])
     dm = depo.module[DEFAULT_MODULE_ID].unwrapped()
     pm = ppo.module[DEFAULT_MODULE_ID].unwrapped()
     start = depo0.module[DEFAULT_MODULE_ID].unwrapped()
@@ -266,13 +271,7 @@ def test_the_comparison_sees_another_surrogate_or_clip_scope(setting):
     else:
         rows = len(bp[Columns.OBS])
         before = [p.detach().clone() for _, p in pairs]
-        pipeline = depo._learner_connector.connectors
-        original = pipeline[-1]
-        pipeline[-1] = _RLlibAdvantages(original, bp[Postprocessing.ADVANTAGES])
-        try:
-            depo.update(episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows)
-        finally:
-            pipeline[-1] = original
+        _depo_update(depo, episodes, bp[Postprocessing.ADVANTAGES])
         ppo.update(episodes=copy.deepcopy(episodes), num_epochs=3, minibatch_size=rows)
         # How far apart the two moves are, per weight, against RLlib's move.
         with torch.no_grad():
