@@ -570,7 +570,13 @@ class DEPOConfig(PPOConfig):
                 replaces ``kl_target``; setting ``kl_target`` without it (here or in
                 a dict config) clears it, for that constant target.
                 ``ppo_config_like`` copies the constant ``kl_target`` (PPO's target
-                is a constant), and IPPO uses the constant too.
+                is a constant), and IPPO uses the constant too. A target that starts
+                far above the step's KL lets PPO's rule halve ``kl_coeff`` every
+                iteration, down to 0 in float32, where x1.5 cannot raise it again
+                (RLlib's rule has the same fixed point): with
+                ``use_two_side_clip=False`` and this default the study's one-member
+                runs lost their penalty (below 1e-6 from iteration 18, 0 from 148;
+                docs/learning.md, round 22).
             bounded_diversity: Measure Eq. 19 on action means clipped to the
                 bounds the env enforces ([-1, 1] under RLlib's
                 ``normalize_actions``, else the action space's bounds), so that
