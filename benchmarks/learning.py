@@ -533,6 +533,9 @@ PHASES = {
             "depo-default-clipnet-ensenv",
             # Added 2026-12-23 (round 17): the default with one member (see _variants).
             "depo-default-clipnet-k1",
+            # Added 2026-12-23 (round 22): the default with kl_window="last", a
+            # "candidate" on more-seeds' seeds 3-6; seeds 0-2 complete its 7.
+            "depo-default-clipnet-kllast",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
