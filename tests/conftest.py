@@ -162,6 +162,14 @@ def numpy_gaussian_logp(actions, mean, log_std):
     return (-0.5 * ((actions - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
 
 
+def numpy_kl_rule(coeff, kl, target):
+    """PPO's adaptive KL rule by hand (RLlib's `_update_module_kl_coeff`): x1.5 where
+    ``kl`` > 2 ``target``, x0.5 where ``kl`` < ``target`` / 2, else unchanged;
+    elementwise over members."""
+    kl = np.asarray(kl)
+    return coeff * np.where(kl > 2 * target, 1.5, np.where(kl < target / 2, 0.5, 1.0))
+
+
 def numpy_gae(rewards, values, next_values, gamma, lam):
     """GAE along one trajectory; ``next_values[t]`` = v(s_{t+1}) (0 after termination)."""
     adv, running = np.zeros(len(rewards)), 0.0

@@ -10,7 +10,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import module_of, numpy_gaussian_logp, numpy_member_forward, small_depo_config
+from conftest import (
+    module_of,
+    numpy_gaussian_logp,
+    numpy_kl_rule,
+    numpy_member_forward,
+    small_depo_config,
+)
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -146,8 +152,7 @@ def test_one_update_moves_every_member_and_targets_by_tau():
     coeffs_after = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].detach().numpy()
     for k in range(3):
         kl = float(stats[member_key(k, KL)].peek())
-        factor = 1.5 if kl > 2 * cfg.kl_target else (0.5 if kl < 0.5 * cfg.kl_target else 1.0)
-        assert coeffs_after[k] == pytest.approx(coeffs_before[k] * factor)
+        assert coeffs_after[k] == pytest.approx(numpy_kl_rule(coeffs_before[k], kl, cfg.kl_target))
         assert float(stats[member_key(k, KL_COEFF)].peek()) == pytest.approx(coeffs_after[k])
 
 

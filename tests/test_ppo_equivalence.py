@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import connector_batch, small_depo_config
+from conftest import connector_batch, numpy_kl_rule, small_depo_config
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -192,11 +192,6 @@ def _depo_update(depo, episodes, advantages, epochs=3):
         pipeline[-1] = original
 
 
-def _rule(c0, kl, target):
-    """PPO's adaptive rule (RLlib's `_update_module_kl_coeff`), by hand."""
-    return c0 * (1.5 if kl > 2 * target else 0.5 if kl < target / 2 else 1.0)
-
-
 @pytest.mark.parametrize("kl_window", ["last", "mean"])
 def test_updates_match_rllibs_ppo_learner(kl_window):
     """Whole `update` calls, three epochs of one minibatch of every row, RLlib's
@@ -224,7 +219,7 @@ def test_updates_match_rllibs_ppo_learner(kl_window):
     last, mean = kls[2], float(np.mean(kls))
     assert abs(last - mean) > 0.01 * last  # the two windows read different KLs
     target = (last + mean) / 4  # 2 * target lies between them
-    assert _rule(c0, last, target) != _rule(c0, mean, target)
+    assert numpy_kl_rule(c0, last, target) != numpy_kl_rule(c0, mean, target)
     cfg = small_depo_config(
         env=ENV, k=1, batch=BATCH, config_cls=IPPOConfig, kl_window=kl_window, kl_target=target
     )
@@ -244,10 +239,10 @@ def test_updates_match_rllibs_ppo_learner(kl_window):
     signal = float(logged[f"member_0/{KL_SIGNAL}"].peek())
     coeff_d = float(depo.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID][0])
     coeff_p = float(ppo.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID])
-    assert coeff_p == pytest.approx(_rule(c0, last, target), rel=1e-6)
+    assert coeff_p == pytest.approx(numpy_kl_rule(c0, last, target), rel=1e-6)
     expected = last if kl_window == "last" else mean
     assert signal == pytest.approx(expected, rel=1e-4)
-    assert coeff_d == pytest.approx(_rule(c0, expected, target), rel=1e-6)
+    assert coeff_d == pytest.approx(numpy_kl_rule(c0, expected, target), rel=1e-6)
     assert (coeff_d == pytest.approx(coeff_p, rel=1e-6)) == (kl_window == "last")
 
 

@@ -10,7 +10,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import connector_batch, module_of, numpy_member_forward, small_depo_config
+from conftest import (
+    connector_batch,
+    module_of,
+    numpy_kl_rule,
+    numpy_member_forward,
+    small_depo_config,
+)
 from ray.rllib.core import COMPONENT_ENV_TO_MODULE_CONNECTOR, DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -219,7 +225,7 @@ def test_kl_coefficient_follows_ppos_rule_on_the_chosen_kl(adaptation):
     else:
         signal = penalty_kl
         assert f"member_0/{STEP_KL}" not in logged  # pi_k_old is not computed
-    expected = c0 * np.where(signal > 2 * target, 1.5, np.where(signal < target / 2, 0.5, 1.0))
+    expected = numpy_kl_rule(c0, signal, target)
     coeffs = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].detach().numpy()
     np.testing.assert_allclose(coeffs, expected, rtol=1e-6)
     np.testing.assert_allclose(per_member("kl_coeff"), expected, rtol=1e-6)
@@ -276,16 +282,15 @@ def test_kl_window_last_reads_the_last_minibatchs_kl_as_rllibs_ppo():
         )
         return signal, step_kl, learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].numpy()
 
-    def rule(kl):
-        return c0 * np.where(kl > 2 * target, 1.5, np.where(kl < target / 2, 0.5, 1.0))
-
-    assert (rule(last) != rule(mean)).any()  # the two windows give other factors
+    assert (
+        numpy_kl_rule(c0, last, target) != numpy_kl_rule(c0, mean, target)
+    ).any()  # the two windows give other factors
     for window, expected in (("last", last), ("mean", mean)):
         signal, step_kl, coeffs = run(window)
         # float32 KLs of order 1e-5: atol 1e-7 is 0.5% of the smallest
         np.testing.assert_allclose(signal, expected, rtol=1e-3, atol=1e-7)
         np.testing.assert_allclose(step_kl, mean, rtol=1e-3, atol=1e-7)  # logged: the mean
-        np.testing.assert_allclose(coeffs, rule(expected), rtol=1e-6)
+        np.testing.assert_allclose(coeffs, numpy_kl_rule(c0, expected, target), rtol=1e-6)
 
 
 def test_kl_window_defaults_to_the_mean_and_survives_the_config_round_trips():
