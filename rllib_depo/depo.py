@@ -574,8 +574,8 @@ class DEPOConfig(PPOConfig):
                 far above the step's KL lets PPO's rule halve ``kl_coeff`` every
                 iteration, down to 0 in float32, where x1.5 cannot raise it again
                 (RLlib's rule has the same fixed point): with
-                ``use_two_side_clip=False`` and this default the study's one-member
-                runs lost their penalty (below 1e-6 from iteration 18, 0 from 148;
+                ``use_two_side_clip=False`` and this default the study's two one-member
+                pilots lost their penalty (below 1e-6 from iteration 18, 0 from 148;
                 docs/learning.md, round 22).
             bounded_diversity: Measure Eq. 19 on action means clipped to the
                 bounds the env enforces ([-1, 1] under RLlib's
