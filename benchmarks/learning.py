@@ -575,8 +575,11 @@ PHASES = {
         "keep_final_checkpoints": True,
         "pools_with": "confirmation",
         # Rounds 17-18: the default (K = 5) against its K = 1 over the pooled seeds
-        # (contrast_table).
-        "contrasts": (("depo-default-clipnet", "depo-default-clipnet-k1"),),
+        # (contrast_table); round 23: the default with kl_window="last" against it.
+        "contrasts": (
+            ("depo-default-clipnet", "depo-default-clipnet-k1"),
+            ("depo-default-clipnet-kllast", "depo-default-clipnet"),
+        ),
     },
 }
 
@@ -1653,7 +1656,8 @@ def report(args) -> str:
                     parts += [
                         "",
                         "Contrasts between ensemble variants over the seeds both finished "
-                        "(rounds 17-18: the default against its K = 1):",
+                        "(rounds 17-18: the default against its K = 1; round 23: the default "
+                        'with kl_window="last" against the default):',
                         "",
                         contrasts,
                     ]
