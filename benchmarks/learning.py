@@ -24,7 +24,8 @@ Phases (``PHASES``):
   per seed (``{env}-{variant}-seed{n}``), run seed by seed (see ``jobs``).
 - ``more-seeds``: the confirmation's protocol on seeds 3-6 for ``DEPOConfig()``
   (that of rounds 9-12 on seeds 3-4; that of round 13 and PPO on 3-6; its K = 1,
-  round 18, on 3-6); the report pools them with the confirmation's seeds 0-2.
+  round 18, on 3-6; its ``kl_window="last"``, rounds 22 and 24, on 3-9); the report
+  pools them with the confirmation's seeds 0-2.
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
   learner in fp32 and under bf16 autocast (``learner_precision``). Needs a CPU with
   bf16 instructions (AVX512-BF16 / AMX): elsewhere DEPO refuses bf16 before training.
@@ -547,8 +548,9 @@ PHASES = {
     "more-seeds": {
         "envs": ("Hopper", "Walker2d"),
         "steps": CONFIRMATION_STEPS,
-        # Seeds 5-6 added 2026-12-22 (round 16): DEPOConfig() and PPO only.
-        "seeds": (3, 4, 5, 6),
+        # Seeds 5-6 added 2026-12-22 (round 16): DEPOConfig() and PPO only. Seeds 7-9
+        # added 2026-12-24 (round 24): depo-default-clipnet-kllast only.
+        "seeds": (3, 4, 5, 6, 7, 8, 9),
         "eval_every": None,
         "per_seed": True,
         # Added 2026-12-22: round 13 made depo-default-clipnet DEPOConfig(); its seeds
