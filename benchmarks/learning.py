@@ -411,6 +411,15 @@ def _variants():
         "DEPO",
         {**v["depo-default-clipnet"][1], "kl_window": "last"},
     )
+    # Round 25 (docs/learning.md): the paper's "w/ Mask" (Table 4, Osband et al. 2016)
+    # on DEPOConfig(): each member trains (actor, critic, KL) on its own random half of
+    # the shared batch, drawn per iteration. The default's members end within a few
+    # points of each other on most seeds, so Eq. 6 averages near-copies; do members
+    # trained on different rows make errors the average cancels?
+    v["depo-default-clipnet-mask"] = (
+        "DEPO",
+        {**v["depo-default-clipnet"][1], "use_bootstrap_masks": True, "bootstrap_mask_prob": 0.5},
+    )
     return v
 
 
@@ -537,6 +546,8 @@ PHASES = {
             # Added 2026-12-23 (round 22): the default with kl_window="last", a
             # "candidate" on more-seeds' seeds 3-6; seeds 0-2 complete its 7.
             "depo-default-clipnet-kllast",
+            # Added 2026-12-24 (round 25): the default with the paper's bootstrap masks.
+            "depo-default-clipnet-mask",
         ),
         # --snapshot commits each trial's scored checkpoint (~1.2 MB DEPO, 0.4 MB PPO).
         "keep_final_checkpoints": True,
