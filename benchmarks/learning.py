@@ -26,6 +26,8 @@ Phases (``PHASES``):
   (that of rounds 9-12 on seeds 3-4; that of round 13 and PPO on 3-6; its K = 1,
   round 18, on 3-6; its ``kl_window="last"``, rounds 22 and 24, on 3-9); the report
   pools them with the confirmation's seeds 0-2.
+- ``long``: ``DEPOConfig()`` and PPO at 3M env steps, seeds 0-2, Walker2d-v5 first
+  (round 26): what two more million steps add to the confirmation's trials.
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
   learner in fp32 and under bf16 autocast (``learner_precision``). Needs a CPU with
   bf16 instructions (AVX512-BF16 / AMX): elsewhere DEPO refuses bf16 before training.
@@ -593,6 +595,21 @@ PHASES = {
             ("depo-default-clipnet", "depo-default-clipnet-k1"),
             ("depo-default-clipnet-kllast", "depo-default-clipnet"),
         ),
+    },
+    # Added 2026-12-24 (round 26): DEPOConfig() and PPO at three times the
+    # confirmation's budget, the confirmation's seeds, Walker2d-v5 (where DEPO is level
+    # with PPO at 1M) first. Nothing in either variant depends on the budget (the
+    # kl_target schedule is in env steps and ends at 500k; lr is constant), so each
+    # trial's first 1M steps are its confirmation trial's, and the phase measures what
+    # the next 2M add. No in-training evaluation; the final checkpoints count.
+    "long": {
+        "envs": ("Walker2d", "Hopper"),
+        "steps": 3 * CONFIRMATION_STEPS,
+        "seeds": (0, 1, 2),
+        "eval_every": None,
+        "per_seed": True,
+        "variants": ("depo-default-clipnet", "ppo"),
+        "keep_final_checkpoints": True,
     },
 }
 
