@@ -599,9 +599,11 @@ PHASES = {
     # Added 2026-12-24 (round 26): DEPOConfig() and PPO at three times the
     # confirmation's budget, the confirmation's seeds, Walker2d-v5 (where DEPO is level
     # with PPO at 1M) first. Nothing in either variant depends on the budget (the
-    # kl_target schedule is in env steps and ends at 500k; lr is constant), so each
-    # trial's first 1M steps are its confirmation trial's, and the phase measures what
-    # the next 2M add. No in-training evaluation; the final checkpoints count.
+    # kl_target schedule is in env steps and ends at 500k; lr is constant). DEPO's
+    # trials repeat their confirmation trials' first 1M steps exactly; PPO's do not
+    # (its confirmation seeds ran on an earlier, unrecorded CPU and drift from iteration
+    # 4-13), so for PPO the two budgets are independent runs of one seed. No
+    # in-training evaluation; the final checkpoints count.
     "long": {
         "envs": ("Walker2d", "Hopper"),
         "steps": 3 * CONFIRMATION_STEPS,
