@@ -9,7 +9,8 @@ once, and ``--report`` turns all of them into ``docs/learning.json`` and the tab
 of ``docs/learning.md`` (between its markers; the analysis around them is written by
 hand), ``--plot`` into curves. ``--snapshot`` (run it, and commit, at every stop) copies
 finished experiments' scores and curves into ``benchmarks/study/`` and archives the
-unfinished ones there (checkpoints and Tune's state, a few MB each): a later session,
+stopped unfinished ones there (checkpoints and Tune's state, a few MB each; one a live
+worker still trains is left for a snapshot after it stops): a later session,
 even on a fresh checkout, skips the former and continues the latter. In the
 confirmation it also keeps each finished trial's scored checkpoint
 (``benchmarks/study/confirmation/final/``), so the trained policies can be scored again.
@@ -694,21 +695,33 @@ def _locked(path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def held(phase_dir: str, name: str) -> bool:
+    """Whether another live process holds experiment ``name`` (its claim file's pid)."""
+    path = os.path.join(phase_dir, f".{name}.claim")
+    try:
+        pid = int(open(path).read().strip() or 0)
+    except (FileNotFoundError, ValueError):
+        return False
+    return bool(pid) and pid != os.getpid() and _alive(pid)
+
+
 def claim(phase_dir: str, name: str) -> bool:
     """Takes experiment ``name`` for this process unless a live process holds it."""
     os.makedirs(phase_dir, exist_ok=True)
-    path = os.path.join(phase_dir, f".{name}.claim")
     with _locked(os.path.join(phase_dir, ".claims.lock")):
-        if os.path.exists(path):
-            try:
-                pid = int(open(path).read().strip() or 0)
-            except ValueError:
-                pid = 0
-            if pid and pid != os.getpid() and _alive(pid):
-                return False
-        with open(path, "w") as f:
+        if held(phase_dir, name):
+            return False
+        with open(os.path.join(phase_dir, f".{name}.claim"), "w") as f:
             f.write(str(os.getpid()))
     return True
+
+
+def selected(args, variant: str, seeds) -> bool:
+    """Whether ``--variants`` and ``--seeds`` select the experiment of ``variant`` that
+    trains ``seeds`` (training and ``--rescore`` alike)."""
+    if args.variants and variant not in args.variants:
+        return False
+    return not args.seeds or set(seeds) <= set(args.seeds)
 
 
 def release(phase_dir: str, name: str) -> None:
@@ -982,13 +995,13 @@ def check_repeats(name: str, row: dict, rescored: dict, anywhere: bool = False) 
 
 
 def rescore(args) -> int:
-    """Rescores (see above) the finished experiments of ``--phase`` (``--variants``)
-    that have no ``rescored_{N}`` file yet and that no live process holds."""
+    """Rescores (see above) the finished experiments of ``--phase`` (``--variants``,
+    ``--seeds``) that have no ``rescored_{N}`` file yet and that no live process holds."""
     n, count = args.rescore, 0
     phase_dir = os.path.join(args.storage, args.phase)
-    for _, variant, _, name in jobs(args.phase):
+    for _, variant, seeds, name in jobs(args.phase):
         out = _rescored_path(args.phase, name, n, args.rescore_explore)
-        if args.variants and variant not in args.variants:
+        if not selected(args, variant, seeds):
             continue
         lock = name + (".rescore_explore" if args.rescore_explore else ".rescore")
         if os.path.exists(out) or not done(args, name) or not claim(phase_dir, lock):
@@ -1098,9 +1111,7 @@ def worker(args) -> int:
     )
     try:
         for env, variant, seeds, name in jobs(args.phase):
-            if args.variants and variant not in args.variants:
-                continue
-            if args.seeds and not set(seeds) <= set(args.seeds):
+            if not selected(args, variant, seeds):
                 continue
             exp_dir = os.path.join(phase_dir, name)
             if done(args, name) or not claim(phase_dir, name):
@@ -1315,10 +1326,11 @@ def _up_to_date(archive: str, folder: str) -> bool:
 
 
 def archive_unfinished(args) -> int:
-    """Packs every started, unfinished experiment of the storage (its trials' results
-    and checkpoints, the 2 newest each, and Tune's state: the newest checkpoint Tune's
-    state knows is among them) into ``benchmarks/study/{phase}/unfinished``; one that has
-    not run since its archive was written keeps that archive (no change to commit)."""
+    """Packs every started, unfinished experiment of the storage that no live process
+    holds (its trials' results and checkpoints, the 2 newest each, and Tune's state: the
+    newest checkpoint Tune's state knows is among them) into
+    ``benchmarks/study/{phase}/unfinished``; one that has not run since its archive was
+    written keeps that archive (no change to commit)."""
     import tarfile
 
     count = 0
@@ -1329,6 +1341,10 @@ def archive_unfinished(args) -> int:
             if os.path.exists(os.path.join(exp_dir, "final.json")):
                 continue
             if not glob.glob(os.path.join(exp_dir, "*", "checkpoint_*")):
+                continue
+            if held(os.path.dirname(exp_dir), name):
+                # still training: its archive is written at a snapshot after it stops
+                print(f"{phase}/{name}: still running (a live process holds it), not archived")
                 continue
             if _up_to_date(_archive(phase, name), exp_dir):
                 continue  # nothing ran since it was packed (or unpacked): keep the file as is
@@ -1989,7 +2005,8 @@ def main(argv=None):
         "--snapshot",
         action="store_true",
         help=f"copy finished experiments' scores and curves into {SNAPSHOT}, and archive "
-        "unfinished ones (newest checkpoints) for the next session (to commit)",
+        "stopped unfinished ones (newest checkpoints) for the next session (to commit); "
+        "one a live worker still trains is not archived",
     )
     p.add_argument(
         "--reached",
@@ -2036,7 +2053,8 @@ def main(argv=None):
         nargs="+",
         type=int,
         metavar="SEED",
-        help="in a per-seed phase (confirmation): run only these of its seeds; default all",
+        help="in a per-seed phase (confirmation, long): run or --rescore only these of its "
+        "seeds; default all",
     )
     args = p.parse_args(argv)
     if args.rescore is not None and args.rescore < 2:
