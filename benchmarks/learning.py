@@ -611,7 +611,9 @@ PHASES = {
         "seeds": (0, 1, 2),
         "eval_every": None,
         "per_seed": True,
-        "variants": ("depo-default-clipnet", "ppo"),
+        # Added 2026-12-24 (round 27, a pilot): the paper's mechanisms (diversity on)
+        # at 3M, where the paper puts the diversity term's effect; seed 0 first.
+        "variants": ("depo-default-clipnet", "ppo", "depo-paper"),
         "keep_final_checkpoints": True,
     },
 }
