@@ -603,7 +603,7 @@ PHASES = {
     # kl_target schedule is in env steps and ends at 500k; lr is constant). DEPO's
     # trials repeat their confirmation trials' first 1M steps exactly; PPO's do not
     # (its confirmation seeds ran on an earlier, unrecorded CPU and drift from iteration
-    # 4-13), so for PPO the two budgets are independent runs of one seed. No
+    # 2-5, counted from 0), so for PPO the two budgets are independent runs of one seed. No
     # in-training evaluation; the final checkpoints count.
     "long": {
         "envs": ("Walker2d", "Hopper"),
