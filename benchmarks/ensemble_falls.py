@@ -9,15 +9,16 @@ fall rate. Per DEPO trial this prints:
 - the fall rate of the Eq. 6 ensemble against its members' mean fall rate, and the mean
   return of episodes that reach the time limit, ensemble against members' mean;
 - whether the members' fall rates differ beyond binomial noise: the chi-square statistic
-  of homogeneity of the K members' fall counts, with a Monte-Carlo p-value (counts drawn
-  binomially at the pooled rate, so small expected counts need no approximation), per
-  trial and summed over trials.
+  of homogeneity of the K members' fall counts, with a Monte-Carlo p-value (a parametric
+  bootstrap: counts drawn binomially at the pooled rate, so small expected counts need no
+  asymptotic approximation), per trial and summed over trials.
 
 - whether policies fall on the same episodes: episodes are paired across a trial's
   policies (``learning.py``'s ``final_scores`` reseeds the env at each policy's run, so
   episode i of every policy starts from the same state); summed over trials, the
   episodes on which two members both fall, and the ensemble and a member both fall,
-  against the count expected if each policy's falls were independent of the start state.
+  against the count expected if the two policies' falls were unrelated (each policy's
+  falls are a function of the start state: evaluation is deterministic).
 
     python benchmarks/ensemble_falls.py                        # every DEPO preset
     python benchmarks/ensemble_falls.py depo-default-clipnet   # DEPOConfig() only
@@ -115,8 +116,8 @@ def main(presets):
         )
     for kind, (seen, expected) in together.items():
         print(
-            f"{kind} pairs: episodes on which both fall {seen}, expected if independent of the "
-            f"start state {expected:.1f} ({seen / expected:.3f}x)"
+            f"{kind} pairs: episodes on which both fall {seen}, expected if their falls were "
+            f"unrelated {expected:.1f} ({seen / expected:.3f}x)"
         )
     if n_tested:
         p_sum = float((chi_null >= chi_total - 1e-9).mean())
