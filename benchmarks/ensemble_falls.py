@@ -11,8 +11,7 @@ fall rate. Per DEPO trial this prints:
 - whether the members' fall rates differ beyond binomial noise: the chi-square statistic
   of homogeneity of the K members' fall counts, with a Monte-Carlo p-value (a parametric
   bootstrap: counts drawn binomially at the pooled rate, so small expected counts need no
-  asymptotic approximation), per trial and summed over trials.
-
+  asymptotic approximation), per trial and summed over trials;
 - whether policies fall on the same episodes: episodes are paired across a trial's
   policies (``learning.py``'s ``final_scores`` reseeds the env at each policy's run, so
   episode i of every policy starts from the same state); summed over trials, the
@@ -24,25 +23,24 @@ fall rate. Per DEPO trial this prints:
     python benchmarks/ensemble_falls.py depo-default-clipnet   # DEPOConfig() only
 """
 
-import glob
-import json
 import os
-import statistics
 import sys
 
 import numpy as np
 
-STUDY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "study")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import learning  # noqa: E402  (the study's committed rescores and its statistics)
+
 TIME_LIMIT = 1000  # Hopper-v5's and Walker2d-v5's max_episode_steps
 DRAWS = 20_000
 
 
 def mean(x):
-    return sum(x) / len(x) if x else float("nan")
+    return learning._mean_se(x)[0] if x else float("nan")
 
 
 def se(x):
-    return statistics.stdev(x) / len(x) ** 0.5 if len(x) > 1 else float("nan")
+    return learning._mean_se(x)[1] if x else float("nan")
 
 
 def chi_square(falls, n):
@@ -56,13 +54,11 @@ def chi_square(falls, n):
 
 
 def trials(presets):
-    for path in sorted(glob.glob(os.path.join(STUDY, "*", "rescored_30", "*.json"))):
-        with open(path) as f:
-            row = json.load(f)["rows"][0]
-        if row["algo"] != "DEPO" or (presets and row["preset"] not in presets):
-            continue
-        phase = os.path.basename(os.path.dirname(os.path.dirname(path)))
-        yield phase, os.path.basename(path)[: -len(".json")], row
+    """Every DEPO row of every phase's committed 30-episode rescore."""
+    for phase in learning.PHASES:
+        for row in learning.load_rescored(phase).get(30, []):
+            if row["algo"] == "DEPO" and (not presets or row["preset"] in presets):
+                yield phase, f"{row['env']} {row['preset']} seed {row['seed']}", row
 
 
 def main(presets):
@@ -70,8 +66,8 @@ def main(presets):
     by_env, chi_total, chi_null, n_tested, n_low = {}, 0.0, 0.0, 0, 0
     together = {"member-member": [0, 0.0], "ensemble-member": [0, 0.0]}  # [seen, expected]
     for phase, name, row in trials(presets):
-        lengths, returns = row["episode_lengths"], row["episode_returns"]
-        members = [k for k in lengths if k.startswith("member_")]
+        lengths, returns = row[learning.LENGTHS], row[learning.EPISODES]
+        members = learning.member_keys(lengths)
         fell = {k: [n < TIME_LIMIT for n in lengths[k]] for k in lengths}
         full = {
             k: mean([r for r, n in zip(returns[k], lengths[k]) if n >= TIME_LIMIT]) for k in lengths
@@ -124,7 +120,7 @@ def main(presets):
         print(
             f"members' fall rates alike? {n_tested} trials with falls: summed chi-square "
             f"{chi_total:.1f} (Monte-Carlo p {p_sum:.4f}, {DRAWS} draws); {n_low} trials with "
-            f"p < 0.05 (expected {0.05 * n_tested:.1f} if every trial's members were alike)"
+            f"p < 0.05 (at most {0.05 * n_tested:.1f} expected if every trial's members were alike)"
         )
 
 

@@ -29,7 +29,7 @@ Phases (``PHASES``):
   pools them with the confirmation's seeds 0-2.
 - ``long``: ``DEPOConfig()`` and PPO at 3M env steps, seeds 0-2, Walker2d-v5 first
   (round 26): what two more million steps add to the confirmation's trials;
-  ``depo-paper`` (round 27); both with lr annealed to 0 at 3M (prepared, not run).
+  ``depo-paper`` (round 27); both with lr annealed to 0 at 3M (round 28).
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
   learner in fp32 and under bf16 autocast (``learner_precision``). Needs a CPU with
   bf16 instructions (AVX512-BF16 / AMX): elsewhere DEPO refuses bf16 before training.
@@ -424,7 +424,7 @@ def _variants():
         "DEPO",
         {**v["depo-default-clipnet"][1], "use_bootstrap_masks": True, "bootstrap_mask_prob": 0.5},
     )
-    # Prepared 2026-12-24 for a later round (not run): at 3M with a constant lr every
+    # Round 28 (docs/learning.md, begun 2026-12-24): at 3M with a constant lr every
     # Hopper final checkpoint, DEPOConfig()'s and PPO's, scores below its 1M one (round
     # 26). Adam's step annealed linearly to 0 over the long phase's 3M env steps, for
     # DEPOConfig() and PPO alike (round 4 annealed over 1M, on an older default).
@@ -624,7 +624,7 @@ PHASES = {
         "per_seed": True,
         # Added 2026-12-24 (round 27, a pilot): the paper's mechanisms (diversity on)
         # at 3M, where the paper puts the diversity term's effect; seed 0 first.
-        # Prepared 2026-12-24 (not run): DEPOConfig() and PPO with lr annealed to 0 at
+        # Round 28 (begun 2026-12-24): DEPOConfig() and PPO with lr annealed to 0 at
         # 3M; unlike the others these depend on the budget and share nothing with the
         # confirmation's trials past iteration 0.
         "variants": (
