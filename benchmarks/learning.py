@@ -55,7 +55,8 @@ edits cannot reach running workers.
 Final scores: each trial's last checkpoint (at the budget), evaluated with
 ``rllib-depo evaluate``'s code in the worker: one env copy, deterministic,
 ``--final-episodes`` (10) episodes per policy (every member and aggregation for
-DEPO / IPPO, the policy for PPO), seed 10000 (episodes unseen in training).
+DEPO / IPPO, the policy for PPO), config seed 10000 (episodes unseen in training; the
+env's seed is 1,010,000: RLlib's EnvRunner adds 1e6 for an evaluation config).
 ``--rescore N`` scores the same checkpoints again with N episodes (ensemble and
 members), for tighter ensemble-vs-member comparisons; its tables follow the others.
 Its first 10 episodes repeat the recorded ones only on the CPU model that scored them
@@ -776,7 +777,8 @@ def final_scores(
     copy, and each policy's per-episode returns (``explore``: sampled actions, as in
     training, instead of each policy's mean).
 
-    Every policy meets the same start states: the runner reseeds its env (seed 10000)
+    Every policy meets the same start states: the runner reseeds its env (config seed
+    10000; env seed 1,010,000, as RLlib's EnvRunner adds 1e6 where ``in_evaluation``)
     at each ``sample(num_episodes=...)``, so the i-th episode of every policy starts
     alike and policies can be compared episode by episode (paired)."""
     from rllib_depo.names import AGGREGATIONS, AVERAGE, ENSEMBLE_EVAL, EVAL_AGGREGATIONS
