@@ -189,6 +189,8 @@ class DEPOConfig(PPOConfig):
         self.use_bootstrap_masks = False
         self.bootstrap_mask_prob = 0.5
         self.use_value_replay = False
+        # No floor under PPO's adapted KL coefficient (RLlib's and the paper's rule).
+        self.kl_coeff_min = 0.0
         # Return-based reward scaling (`rllib_depo.return_scaling`; off: the paper's).
         self.return_scaling = False
         # Env copies the Eq. 6 ensemble drives in training, per K member copies (0: the paper's).
@@ -470,6 +472,7 @@ class DEPOConfig(PPOConfig):
         kl_reference: Optional[str] = NotProvided,
         kl_adaptation: Optional[str] = NotProvided,
         kl_window: Optional[str] = NotProvided,
+        kl_coeff_min: Optional[float] = NotProvided,
         kl_target_schedule: Optional[List[List[float]]] = NotProvided,
         bounded_diversity: Optional[bool] = NotProvided,
         grad_clip_scope: Optional[str] = NotProvided,
@@ -558,6 +561,17 @@ class DEPOConfig(PPOConfig):
                 the mean in 67-96% of iterations, so at one ``kl_target`` "last"
                 holds a member to a smaller step. With several learners each reads
                 the mean over learners of the chosen KL.
+            kl_coeff_min: A floor under each member's KL coefficient: after PPO's
+                rule (x1.5 / x0.5) the coefficient is max(its new value,
+                ``kl_coeff_min``). Default 0.0, no floor (RLlib's and the paper's
+                rule). It keeps the KL term from fading where every step is small,
+                e.g. with ``lr`` annealed to 0 (the learning study's round 28: the
+                coefficient fell 10-16x late in training), and it removes the
+                float32 fixed point at 0 that halving reaches (see
+                ``kl_target_schedule``). At most ``kl_coeff`` (the coefficient's
+                start), so the floor never raises a coefficient the rule did not
+                lower. Not copied to PPO by ``ppo_config_like`` (RLlib's PPO has no
+                floor).
             kl_target_schedule: ``kl_target`` as a function of the env steps
                 sampled so far, in RLlib's schedule format (as ``lr`` takes it):
                 ``[[0, 0.1], [500_000, 0.01]]`` moves the target linearly from 0.1
@@ -649,6 +663,7 @@ class DEPOConfig(PPOConfig):
             ("kl_reference", kl_reference),
             ("kl_adaptation", kl_adaptation),
             ("kl_window", kl_window),
+            ("kl_coeff_min", kl_coeff_min),
             ("kl_target_schedule", kl_target_schedule),
             ("bounded_diversity", bounded_diversity),
             ("grad_clip_scope", grad_clip_scope),
@@ -673,6 +688,24 @@ class DEPOConfig(PPOConfig):
             "fcnet_hiddens": list(DEFAULT_HIDDENS),
             "fcnet_activation": DEFAULT_ACTIVATION,
         }
+
+    def _validate_kl_coeff_min(self) -> None:
+        """``kl_coeff_min`` a finite number in [0, ``kl_coeff``]."""
+        floor = self.kl_coeff_min
+        number = (int, float, np.integer, np.floating)
+        if isinstance(floor, bool) or not isinstance(floor, number) or not 0 <= floor < np.inf:
+            self._value_error(
+                f"kl_coeff_min={floor!r} must be a finite number >= 0: the floor under each "
+                "member's KL coefficient after PPO's rule (0.0: no floor)."
+            )
+        start = self.kl_coeff
+        if isinstance(start, number) and not isinstance(start, bool) and floor > start:
+            self._value_error(
+                f"kl_coeff_min={floor!r} is above kl_coeff={start!r}, the coefficient's "
+                "start: the floor would raise it before PPO's rule ever lowered it. Set "
+                f"kl_coeff to at least {floor!r} (e.g. `.training(kl_coeff={floor!r}, "
+                f"kl_coeff_min={floor!r})`) or lower kl_coeff_min."
+            )
 
     def _validate_kl_target(self) -> None:
         """``kl_target`` a positive number; ``kl_target_schedule`` None or RLlib's
@@ -838,6 +871,7 @@ class DEPOConfig(PPOConfig):
                 "as RLlib's PPO reads it)."
             )
         self._validate_kl_target()
+        self._validate_kl_coeff_min()
         if self.grad_clip_scope not in GRAD_CLIP_SCOPES:
             self._value_error(
                 f"grad_clip_scope={self.grad_clip_scope!r} is unknown: use 'member' (one clip over "

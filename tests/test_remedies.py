@@ -695,6 +695,45 @@ def test_evaluation_runners_get_the_training_filter_statistics(
         algo.stop()
 
 
+# ---- kl_coeff_min ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "target, floor, updates, expected",
+    [
+        # every member's KL far below target / 2: x0.5 per update, held at the floor
+        (10.0, 0.4, 1, 0.4),  # max(0.5 x 0.5, 0.4)
+        (10.0, 0.4, 2, 0.4),  # max(0.4 x 0.5, 0.4): no lower than the floor
+        (10.0, 0.1, 1, 0.25),  # the floor below the halved value: PPO's rule alone
+        (10.0, 0.0, 2, 0.125),  # no floor: 0.5 x 0.5 x 0.5, RLlib's rule
+        (1e-9, 0.4, 1, 0.75),  # KL above 2 x target: x1.5, the floor has nothing to do
+    ],
+)
+def test_kl_coeff_min_floors_the_adapted_coefficient(target, floor, updates, expected):
+    """PPO's rule (x0.5 below target / 2, x1.5 above 2 target) then max(., kl_coeff_min),
+    against the hand-derived coefficients from kl_coeff 0.5."""
+    c0 = 0.5
+    cfg, learner, _, episodes = build(
+        kl_adaptation="own_step", kl_coeff=c0, kl_target=target, kl_coeff_min=floor
+    )
+    for _ in range(updates):
+        learner.update(episodes=copy.deepcopy(episodes), num_epochs=2, minibatch_size=64)
+    coeffs = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].numpy()
+    np.testing.assert_allclose(coeffs, np.full(K, expected), rtol=1e-6)
+
+
+def test_kl_coeff_min_defaults_to_no_floor_and_survives_the_config_round_trips():
+    assert DEPOConfig().kl_coeff_min == 0.0
+    assert DEPOConfig.paper().kl_coeff_min == 0.0
+    assert IPPOConfig().kl_coeff_min == 0.0
+    assert DEPOConfig.from_dict({"kl_coeff_min": 0.1}).kl_coeff_min == 0.1
+    state = DEPOConfig().environment(ENV).training(kl_coeff_min=0.1).get_state()
+    assert DEPOConfig.from_state(dict(state)).kl_coeff_min == 0.1
+    old = {k: v for k, v in state.items() if k != "kl_coeff_min"}
+    assert DEPOConfig.from_state(old).kl_coeff_min == 0.0  # saved before the setting
+    assert not hasattr(ppo_config_like(DEPOConfig().training(kl_coeff_min=0.1)), "kl_coeff_min")
+
+
 # ---- bad input -------------------------------------------------------------------
 
 
@@ -704,6 +743,10 @@ def test_evaluation_runners_get_the_training_filter_statistics(
         ({"kl_reference": "behavior"}, "kl_reference='behavior' is unknown"),
         ({"kl_adaptation": "step"}, "kl_adaptation='step' is unknown"),
         ({"kl_window": "first"}, "kl_window='first' is unknown"),
+        ({"kl_coeff_min": -0.1}, "kl_coeff_min=-0.1 must be a finite number >= 0"),
+        ({"kl_coeff_min": float("inf")}, "kl_coeff_min=inf must be a finite number >= 0"),
+        ({"kl_coeff_min": True}, "kl_coeff_min=True must be a finite number >= 0"),
+        ({"kl_coeff_min": 0.5}, "kl_coeff_min=0.5 is above kl_coeff=0.2"),
         ({"grad_clip_scope": "actor"}, "grad_clip_scope='actor' is unknown"),
         ({"bounded_diversity": "yes"}, "bounded_diversity='yes' must be True or False"),
     ],

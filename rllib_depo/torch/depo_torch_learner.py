@@ -615,7 +615,8 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
     ) -> None:
         """PPO's adaptive KL rule, per member: coefficient k x1.5 where member k's mean
         KL exceeds 2 ``kl_target``, x0.5 where it is below ``kl_target`` / 2
-        (``kl_target`` this iteration's, `kl_target_now`; the config's if not given)."""
+        (``kl_target`` this iteration's, `kl_target_now`; the config's if not given),
+        then no lower than ``kl_coeff_min``."""
         target = config.kl_target if kl_target is None else kl_target
         coeffs = self.curr_kl_coeffs_per_module[module_id]
         kl = torch.as_tensor(kl_loss, dtype=coeffs.dtype, device=coeffs.device)
@@ -625,6 +626,7 @@ class DEPOTorchLearner(DEPOLearner, PPOTorchLearner):
             torch.where(kl < 0.5 * target, torch.full_like(coeffs, 0.5), torch.ones_like(coeffs)),
         )
         coeffs.data *= factor
+        coeffs.data.clamp_(min=float(config.kl_coeff_min))
 
     @override(DEPOLearner)
     def after_gradient_based_update(self, *, timesteps: Dict[str, Any]) -> None:
