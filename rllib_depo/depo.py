@@ -567,11 +567,12 @@ class DEPOConfig(PPOConfig):
                 rule). It keeps the KL term from fading where every step is small,
                 e.g. with ``lr`` annealed to 0 (the learning study's round 28: the
                 coefficient fell 10-16x late in training), and it removes the
-                float32 fixed point at 0 that halving reaches (see
+                float32 fixed point at 0 that halving reaches (a floor > 0; see
                 ``kl_target_schedule``). At most ``kl_coeff`` (the coefficient's
                 start), so the floor never raises a coefficient the rule did not
-                lower. Not copied to PPO by ``ppo_config_like`` (RLlib's PPO has no
-                floor).
+                lower (a floor above the default start, 0.2, needs ``kl_coeff``
+                raised with it); 0.0 where ``use_kl_loss`` is False. Not copied
+                to PPO by ``ppo_config_like`` (RLlib's PPO has no floor).
             kl_target_schedule: ``kl_target`` as a function of the env steps
                 sampled so far, in RLlib's schedule format (as ``lr`` takes it):
                 ``[[0, 0.1], [500_000, 0.01]]`` moves the target linearly from 0.1
@@ -690,16 +691,34 @@ class DEPOConfig(PPOConfig):
         }
 
     def _validate_kl_coeff_min(self) -> None:
-        """``kl_coeff_min`` a finite number in [0, ``kl_coeff``]."""
-        floor = self.kl_coeff_min
+        """``kl_coeff`` a finite number >= 0 where the KL penalty is on; ``kl_coeff_min``
+        a finite number in [0, ``kl_coeff``], and 0 where the penalty is off."""
         number = (int, float, np.integer, np.floating)
-        if isinstance(floor, bool) or not isinstance(floor, number) or not 0 <= floor < np.inf:
+
+        def finite_non_negative(x):
+            return not isinstance(x, bool) and isinstance(x, number) and 0 <= x < np.inf
+
+        floor, start = self.kl_coeff_min, self.kl_coeff
+        if not finite_non_negative(floor):
             self._value_error(
                 f"kl_coeff_min={floor!r} must be a finite number >= 0: the floor under each "
-                "member's KL coefficient after PPO's rule (0.0: no floor)."
+                "member's KL coefficient after PPO's rule. Use e.g. "
+                "`.training(kl_coeff_min=0.05)`, or 0.0 for no floor."
             )
-        start = self.kl_coeff
-        if isinstance(start, number) and not isinstance(start, bool) and floor > start:
+        if not self.use_kl_loss:
+            if floor > 0:
+                self._value_error(
+                    f"kl_coeff_min={floor!r} has no effect with use_kl_loss=False: there is "
+                    "no KL coefficient to floor. Drop it (kl_coeff_min=0.0) or turn the "
+                    "KL penalty on."
+                )
+            return
+        if not finite_non_negative(start):
+            self._value_error(
+                f"kl_coeff={start!r} must be a finite number >= 0: the KL penalty's starting "
+                "coefficient, which PPO's rule then adapts per member (e.g. 0.2)."
+            )
+        if floor > start:
             self._value_error(
                 f"kl_coeff_min={floor!r} is above kl_coeff={start!r}, the coefficient's "
                 "start: the floor would raise it before PPO's rule ever lowered it. Set "

@@ -722,6 +722,21 @@ def test_kl_coeff_min_floors_the_adapted_coefficient(target, floor, updates, exp
     np.testing.assert_allclose(coeffs, np.full(K, expected), rtol=1e-6)
 
 
+def test_kl_coeff_min_floors_each_member_on_its_own():
+    """One call of the rule with member KLs 0, 1 and 100 against target 1 from 0.5:
+    x0.5, x1, x1.5 by hand (0.25, 0.5, 0.75), then the floor 0.3 lifts only the first."""
+    cfg = small_depo_config(env=ENV, k=K, kl_coeff=0.5, kl_target=1.0, kl_coeff_min=0.3)
+    learner = cfg.build_learner(env=gym.make(ENV))
+    learner._update_module_kl_coeff(
+        module_id=DEFAULT_MODULE_ID,
+        config=learner.config.get_config_for_module(DEFAULT_MODULE_ID),
+        kl_loss=np.array([0.0, 1.0, 100.0]),
+        kl_target=1.0,
+    )
+    coeffs = learner.curr_kl_coeffs_per_module[DEFAULT_MODULE_ID].numpy()
+    np.testing.assert_allclose(coeffs, [0.3, 0.5, 0.75], rtol=1e-6)
+
+
 def test_kl_coeff_min_defaults_to_no_floor_and_survives_the_config_round_trips():
     assert DEPOConfig().kl_coeff_min == 0.0
     assert DEPOConfig.paper().kl_coeff_min == 0.0
@@ -747,6 +762,11 @@ def test_kl_coeff_min_defaults_to_no_floor_and_survives_the_config_round_trips()
         ({"kl_coeff_min": float("inf")}, "kl_coeff_min=inf must be a finite number >= 0"),
         ({"kl_coeff_min": True}, "kl_coeff_min=True must be a finite number >= 0"),
         ({"kl_coeff_min": 0.5}, "kl_coeff_min=0.5 is above kl_coeff=0.2"),
+        ({"kl_coeff": -1.0}, "kl_coeff=-1.0 must be a finite number >= 0"),
+        (
+            {"kl_coeff_min": 0.1, "use_kl_loss": False, "kl_target_schedule": None},
+            "kl_coeff_min=0.1 has no effect with use_kl_loss=False",
+        ),
         ({"grad_clip_scope": "actor"}, "grad_clip_scope='actor' is unknown"),
         ({"bounded_diversity": "yes"}, "bounded_diversity='yes' must be True or False"),
     ],
@@ -754,6 +774,11 @@ def test_kl_coeff_min_defaults_to_no_floor_and_survives_the_config_round_trips()
 def test_bad_remedy_settings_are_refused_with_the_fix(setting, match):
     with pytest.raises(ValueError, match=match):
         DEPOConfig().environment(ENV).training(**setting).validate()
+
+
+def test_ippo_refuses_a_bad_kl_coeff_min_as_depo_does():
+    with pytest.raises(ValueError, match="kl_coeff_min=-0.1 must be a finite number >= 0"):
+        IPPOConfig().environment(ENV).training(kl_coeff_min=-0.1).validate()
 
 
 def test_unknown_observation_filter_is_refused():
