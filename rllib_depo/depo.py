@@ -107,6 +107,8 @@ DEFAULT_TRAINING = {
     "use_two_side_clip": True,
     "normalize_advantages": True,
 }
+# What the settings' checks accept as a number (bool excluded where it matters).
+NUMBER_TYPES = (int, float, np.integer, np.floating)
 DEFAULT_MODEL = {"fcnet_hiddens": list(DEFAULT_HIDDENS), "fcnet_activation": DEFAULT_ACTIVATION}
 DEFAULT_OBSERVATION_FILTER = "MeanStdFilter"
 
@@ -693,10 +695,9 @@ class DEPOConfig(PPOConfig):
     def _validate_kl_coeff_min(self) -> None:
         """``kl_coeff`` a finite number >= 0 where the KL penalty is on; ``kl_coeff_min``
         a finite number in [0, ``kl_coeff``], and 0 where the penalty is off."""
-        number = (int, float, np.integer, np.floating)
 
         def finite_non_negative(x):
-            return not isinstance(x, bool) and isinstance(x, number) and 0 <= x < np.inf
+            return not isinstance(x, bool) and isinstance(x, NUMBER_TYPES) and 0 <= x < np.inf
 
         floor, start = self.kl_coeff_min, self.kl_coeff
         if not finite_non_negative(floor):
@@ -730,9 +731,8 @@ class DEPOConfig(PPOConfig):
         """``kl_target`` a positive number; ``kl_target_schedule`` None or RLlib's
         ``[[0, target], [env steps, target], ...]`` with positive targets and env
         steps that do not decrease, used where the KL penalty is on."""
-        number = (int, float, np.integer, np.floating)
         target = self.kl_target
-        if isinstance(target, bool) or not isinstance(target, number) or not target > 0:
+        if isinstance(target, bool) or not isinstance(target, NUMBER_TYPES) or not target > 0:
             hint = (
                 f" For a schedule use `.training(kl_target_schedule={list(target)!r})`."
                 if isinstance(target, (list, tuple))
@@ -763,7 +763,7 @@ class DEPOConfig(PPOConfig):
         bad = [
             pair
             for pair in schedule
-            if any(isinstance(x, bool) or not isinstance(x, number) for x in pair)
+            if any(isinstance(x, bool) or not isinstance(x, NUMBER_TYPES) for x in pair)
             or not pair[1] > 0
         ]
         if bad or any(b < a for a, b in zip(steps, steps[1:])):

@@ -713,7 +713,7 @@ def test_kl_coeff_min_floors_the_adapted_coefficient(target, floor, updates, exp
     """PPO's rule (x0.5 below target / 2, x1.5 above 2 target) then max(., kl_coeff_min),
     against the hand-derived coefficients from kl_coeff 0.5."""
     c0 = 0.5
-    cfg, learner, _, episodes = build(
+    _, learner, _, episodes = build(
         kl_adaptation="own_step", kl_coeff=c0, kl_target=target, kl_coeff_min=floor
     )
     for _ in range(updates):
