@@ -237,6 +237,7 @@ def main():
     p.add_argument("--shard", default="0/1", help="i/n: score every n-th trial from the i-th")
     args = p.parse_args()
     if args.run:
+        torch.set_num_threads(1)  # as the final scores and rescores ran (learning.py)
         run(args)
     if args.report or not args.run:
         print(report())
