@@ -25,6 +25,7 @@ states, same CPU model), else the trial stops with an error.
 
     python benchmarks/aggregations.py --run --storage /work/results/study [--shard 0/2]
     python benchmarks/aggregations.py --report
+    python benchmarks/aggregations.py --run --set differ ...   # exploratory, see DIFFER
 
 ``--run`` writes ``benchmarks/study/{phase}/aggregations_30/{name}.json`` per trial (to
 commit) and skips trials that have one: it resumes after any stop. ``--report`` reads only
@@ -49,12 +50,28 @@ import learning  # noqa: E402  (the study's trials, rescores and statistics)
 EPISODES = 30
 TIME_LIMIT = 1000  # Hopper-v5's and Walker2d-v5's max_episode_steps
 # DEPOConfig()'s trials with a committed 30-episode rescore: 1M env steps (seeds 0-6) and
-# 3M (seeds 0-2, constant and annealed lr).
+# 3M (seeds 0-2, constant and annealed lr). Round 29's decision reads these.
 TRIALS = {
     "confirmation": ("depo-default-clipnet",),
     "more-seeds": ("depo-default-clipnet",),
     "long": ("depo-default-clipnet", "depo-default-clipnet-lranneal3m"),
 }
+# Exploratory (decides nothing; `--set differ`): the other presets' 1M trials whose members
+# differ in fall rate (homogeneity p < 0.05 in `ensemble_falls.py`, chosen from the members'
+# committed episodes before any candidate ran on them), where a reduction of the members'
+# actions has something to choose between.
+DIFFER = (
+    "hopper-depo-default-clipnet-ensenv-seed0",
+    "hopper-depo-default-clipnet-mask-seed1",
+    "hopper-depo-default-klstep-kltsched-long-seed1",
+    "hopper-depo-default-klstep-kltsched-seed0",
+    "walker2d-depo-default-clipnet-ensenv-seed0",
+    "walker2d-depo-default-clipnet-ensenv-seed2",
+    "walker2d-depo-default-clipnet-kllast-seed0",
+    "walker2d-depo-default-k3-seed1",
+    "walker2d-depo-default-klstep-seed2",
+    "walker2d-depo-seed0",
+)
 ENSEMBLE = "ensemble"
 
 
@@ -93,13 +110,15 @@ def _out_path(phase: str, name: str) -> str:
     return os.path.join(learning.SNAPSHOT, phase, f"aggregations_{EPISODES}", name + ".json")
 
 
-def jobs():
-    """(phase, experiment name, its committed rescored row) of every trial to score: each
-    per-seed experiment of ``TRIALS`` that has a committed 30-episode rescore."""
-    for phase, presets in TRIALS.items():
+def jobs(which: str = "default"):
+    """(phase, experiment name, its committed rescored row) of every trial of set
+    ``which`` that has a committed 30-episode rescore: ``"default"`` (``TRIALS``) or
+    ``"differ"`` (``DIFFER``, all in the confirmation phase)."""
+    for phase, presets in TRIALS.items() if which == "default" else [("confirmation", None)]:
         for _, variant, _, name in learning.jobs(phase):
             path = learning._rescored_path(phase, name, EPISODES)
-            if variant in presets and os.path.exists(path):
+            chosen = variant in presets if presets else name in DIFFER
+            if chosen and os.path.exists(path):
                 with open(path) as f:
                     (row,) = json.load(f)["rows"]
                 yield phase, name, row
@@ -138,7 +157,7 @@ def score(args, phase: str, name: str, row: dict) -> dict:
 
 def run(args) -> None:
     shard, shards = (int(x) for x in args.shard.split("/"))
-    for i, (phase, name, row) in enumerate(jobs()):
+    for i, (phase, name, row) in enumerate(jobs(args.set)):
         out = _out_path(phase, name)
         if i % shards != shard or os.path.exists(out):
             continue
@@ -155,11 +174,11 @@ def _falls(lengths) -> float:
     return float(np.mean([n < TIME_LIMIT for n in lengths]))
 
 
-def report() -> str:
+def report(which: str = "default") -> str:
     """Per trial and pooled (1M, 3M; each env): every candidate minus Eq. 6 (paired per
     episode, trial means), minus the held-out best member (g), and fall rates."""
     rows = []
-    for phase, name, rescored in jobs():
+    for phase, name, rescored in jobs(which):
         path = _out_path(phase, name)
         if not os.path.exists(path):
             continue
@@ -234,13 +253,16 @@ def main():
     p.add_argument("--run", action="store_true", help="score the trials that have no file yet")
     p.add_argument("--report", action="store_true", help="print the tables from the files")
     p.add_argument("--storage", default=os.path.expanduser("~/ray_results/depo_study"))
+    p.add_argument(
+        "--set", choices=("default", "differ"), default="default", help="which trials (see DIFFER)"
+    )
     p.add_argument("--shard", default="0/1", help="i/n: score every n-th trial from the i-th")
     args = p.parse_args()
     if args.run:
         torch.set_num_threads(1)  # as the final scores and rescores ran (learning.py)
         run(args)
     if args.report or not args.run:
-        print(report())
+        print(report(args.set))
 
 
 if __name__ == "__main__":
