@@ -124,7 +124,12 @@ def jobs(which: str = "default"):
                 yield phase, name, row
 
 
-def score(args, phase: str, name: str, row: dict) -> dict:
+def score(args, phase: str, name: str, row: dict, strict: bool = True) -> dict:
+    """One trial's Eq. 6 ensemble and every candidate, 30 deterministic episodes each
+    from the committed rescore's start states. The ensemble must repeat the committed
+    episodes (``strict``, the decision's trials), else this stops; not ``strict`` (the
+    exploratory set) a mismatch is recorded (``ensemble_repeats``: False) and the
+    candidates stay paired with this run's own ensemble episodes."""
     from rllib_depo.names import AVERAGE
     from rllib_depo.tools.evaluation import CheckpointPolicy
 
@@ -136,7 +141,7 @@ def score(args, phase: str, name: str, row: dict) -> dict:
         runs = {ENSEMBLE: policy.run(EPISODES, aggregation=AVERAGE)}
         recorded = row["episode_returns"][ENSEMBLE]
         again = [round(x, 3) for x in runs[ENSEMBLE].returns]
-        if again != recorded:
+        if again != recorded and strict:
             raise SystemExit(
                 f"{name}: the Eq. 6 ensemble's episodes {again[:3]}... do not repeat the "
                 f"committed rescore's {recorded[:3]}... (rescored on {row.get('cpu')}, here "
@@ -151,6 +156,7 @@ def score(args, phase: str, name: str, row: dict) -> dict:
     return {k: row[k] for k in keep} | {
         "episode_returns": {k: [round(x, 3) for x in r.returns] for k, r in runs.items()},
         "episode_lengths": {k: r.lengths for k, r in runs.items()},
+        "ensemble_repeats": again == recorded,
         "cpu": learning.CPU_MODEL,
     }
 
@@ -162,7 +168,7 @@ def run(args) -> None:
         if i % shards != shard or os.path.exists(out):
             continue
         start = time.time()
-        result = score(args, phase, name, row)
+        result = score(args, phase, name, row, strict=args.set == "default")
         os.makedirs(os.path.dirname(out), exist_ok=True)
         with open(out + ".part", "w") as f:
             json.dump(result, f, separators=(",", ":"))
@@ -190,7 +196,8 @@ def report(which: str = "default") -> str:
         r = {
             "budget": "1M" if phase != "long" else "3M",
             "env": rescored["env"].split("-")[0],
-            "trial": f"{rescored['preset']} seed {rescored['seed']} ({phase})",
+            "trial": f"{rescored['preset']} seed {rescored['seed']} ({phase})"
+            + ("" if scored.get("ensemble_repeats", True) else " [not repeated: g unpaired]"),
             "members_falls": float(np.mean([_falls(ln[k]) for k in members])),
             "members_mean": float(np.mean([np.mean(ep[k]) for k in members])),
         }
@@ -199,7 +206,9 @@ def report(which: str = "default") -> str:
             r[pol] = float(x.mean())
             r[pol + "_falls"] = _falls(scored["episode_lengths"][pol])
             r[pol + "_g"] = float((x - best).mean())
-            r[pol + "_d"] = float((x - np.array(ep[ENSEMBLE])).mean())
+            # Paired with this run's Eq. 6 episodes (the committed ones wherever they
+            # repeat, which the decision's trials must).
+            r[pol + "_d"] = float((x - np.array(scored["episode_returns"][ENSEMBLE])).mean())
         rows.append(r)
     out = [
         f"Round 29: robust aggregations on DEPOConfig()'s final checkpoints, {EPISODES} "
