@@ -29,7 +29,8 @@ Phases (``PHASES``):
   pools them with the confirmation's seeds 0-2.
 - ``long``: ``DEPOConfig()`` and PPO at 3M env steps, seeds 0-2, Walker2d-v5 first
   (round 26): what two more million steps add to the confirmation's trials;
-  ``depo-paper`` (round 27); both with lr annealed to 0 at 3M (round 28).
+  ``depo-paper`` (round 27); both with lr annealed to 0 at 3M (round 28); the annealed
+  default with a floor under its KL coefficients (round 30, a pilot).
 - ``precision``: Hopper-v5, 300k env steps, seeds 0-2: DEPO's defaults with the
   learner in fp32 and under bf16 autocast (``learner_precision``). Needs a CPU with
   bf16 instructions (AVX512-BF16 / AMX): elsewhere DEPO refuses bf16 before training.
@@ -435,6 +436,17 @@ def _variants():
         {**v["depo-default-clipnet"][1], "lr": annealed_long},
     )
     v["ppo-lranneal3m"] = ("PPO", {**PPO_BASE, "lr": annealed_long})
+    # Round 30 (a pilot, docs/learning.md): round 28's annealed default with a floor of
+    # 0.05 under each member's adapted KL coefficient (kl_coeff_min). Under annealing
+    # member 0's coefficient fell from 0.17-0.49 to 1e-14 - 2e-11 over the last 30-50
+    # iterations, and member_spread rose 2.8-5.1x on 4 of 6 trials. The floor is below
+    # the coefficient's early range (0.08-1.6), so the trial should repeat round 28's
+    # until late: does holding the coefficient keep the members together, and does it
+    # change the final scores?
+    v["depo-default-clipnet-lranneal3m-klmin"] = (
+        "DEPO",
+        {**v["depo-default-clipnet-lranneal3m"][1], "kl_coeff_min": 0.05},
+    )
     return v
 
 
@@ -634,6 +646,7 @@ PHASES = {
             "depo-paper",
             "depo-default-clipnet-lranneal3m",
             "ppo-lranneal3m",
+            "depo-default-clipnet-lranneal3m-klmin",
         ),
         "keep_final_checkpoints": True,
     },
