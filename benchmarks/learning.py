@@ -1294,6 +1294,19 @@ def _curve(trial_dir: str) -> dict:
     out["members"] = {
         m.split("/")[0]: [value((r.get("env_runners") or {}).get(m)) for r in rows] for m in members
     }
+
+    # Each member's adapted KL coefficient and its KL term (added 2026-12-24, round 30;
+    # absent before), to 5 significant digits: a coefficient halved toward 0 (round 28's
+    # 1e-14) would round to 0 at 5 decimals.
+    def significant(v):
+        return float(f"{v:.5g}") if isinstance(v, (int, float)) and math.isfinite(v) else None
+
+    learner = [(r.get("learners") or {}).get("default_policy") or {} for r in rows]
+    for curve, suffix in (("kl_coeff", "/kl_coeff"), ("kl", "/kl")):
+        keys = sorted(
+            {k for d in learner for k in d if k.startswith("member_") and k.endswith(suffix)}
+        )
+        out[curve] = {k.split("/")[0]: [significant(d.get(k)) for d in learner] for k in keys}
     return out
 
 
