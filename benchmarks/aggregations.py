@@ -130,6 +130,36 @@ def reduced_by(fn):
         objectives.ensemble_average = before
 
 
+def _forward_before_5ded141(self, x: torch.Tensor) -> torch.Tensor:
+    """``EnsembleLinear.forward`` as it was until commit 5ded141 (2026-12-18 04:46): a
+    shared ``(B, in)`` input through ``matmul`` plus the bias, not ``baddbmm``. The same
+    function, rounded differently: the rescores committed before that commit repeat
+    only under it (round 31)."""
+    if x.dim() == 2:
+        return torch.matmul(x, self.weight) + self.bias
+    return torch.baddbmm(self.bias, x, self.weight)
+
+
+# The layer forwards a committed rescore may have run under, today's first: each trial is
+# scored under the first whose Eq. 6 episodes repeat the committed ones.
+FORWARDS = {"baddbmm": None, "matmul+bias (before 5ded141)": _forward_before_5ded141}
+
+
+@contextlib.contextmanager
+def computed_by(forward):
+    """``EnsembleLinear.forward`` replaced by ``forward`` in this process (``None``: as it
+    is), then restored."""
+    from rllib_depo.torch.ensemble_mlp import EnsembleLinear
+
+    before = EnsembleLinear.forward
+    if forward is not None:
+        EnsembleLinear.forward = forward
+    try:
+        yield
+    finally:
+        EnsembleLinear.forward = before
+
+
 @contextlib.contextmanager
 def votes_recorded(policy, calls: list):
     """While Voting acts, each forward pass's ``(member chosen, v_k(s) of all K critics)``
@@ -222,26 +252,36 @@ def score(args, phase: str, name: str, row: dict, strict: bool = True, rnd: int 
     )[0]
     policy = CheckpointPolicy(os.path.join(trial, row["checkpoint"]), seed=10_000)
     try:
-        runs = {ENSEMBLE: policy.run(EPISODES, aggregation=AVERAGE)}
         recorded = row["episode_returns"][ENSEMBLE]
-        again = [round(x, 3) for x in runs[ENSEMBLE].returns]
-        if again != recorded and strict:
-            raise SystemExit(
-                f"{name}: the Eq. 6 ensemble's episodes {again[:3]}... do not repeat the "
-                f"committed rescore's {recorded[:3]}... (rescored on {row.get('cpu')}, here "
-                f"{learning.CPU_MODEL}): the candidates would not be paired with it."
-            )
+        tried = {}
+        for forward, fn in FORWARDS.items():
+            with computed_by(fn):
+                tried[forward] = policy.run(EPISODES, aggregation=AVERAGE)
+            again = [round(x, 3) for x in tried[forward].returns]
+            if again == recorded:
+                break
+        else:  # none repeats: today's forward, paired with its own Eq. 6 episodes
+            forward, fn = next(iter(FORWARDS.items()))
+            again = [round(x, 3) for x in tried[forward].returns]
+            if strict:
+                raise SystemExit(
+                    f"{name}: the Eq. 6 ensemble's episodes {again[:3]}... do not repeat the "
+                    f"committed rescore's {recorded[:3]}... under any of {list(FORWARDS)} "
+                    f"(rescored on {row.get('cpu')}, here {learning.CPU_MODEL}): the "
+                    "candidates would not be paired with it."
+                )
+        runs = {ENSEMBLE: tried[forward]}
         extra = {}
         for cand in ROUNDS[rnd]["candidates"]:
             if cand == VOTING:
                 calls = []
-                with votes_recorded(policy, calls):
+                with computed_by(fn), votes_recorded(policy, calls):
                     runs[cand] = policy.run(EPISODES, aggregation=VOTING)
                 extra[VOTING] = voting_diagnostics(
                     per_episode(calls, runs[cand].lengths), policy.num_policies
                 )
             else:
-                with reduced_by(REDUCTIONS[cand]):
+                with computed_by(fn), reduced_by(REDUCTIONS[cand]):
                     runs[cand] = policy.run(EPISODES, aggregation=AVERAGE)
     finally:
         policy.close()
