@@ -292,6 +292,7 @@ def score(args, phase: str, name: str, row: dict, strict: bool = True, rnd: int 
             "episode_returns": {k: [round(x, 3) for x in r.returns] for k, r in runs.items()},
             "episode_lengths": {k: r.lengths for k, r in runs.items()},
             "ensemble_repeats": again == recorded,
+            "forward": forward,
             "cpu": learning.CPU_MODEL,
         }
         | ({"diagnostics": extra} if extra else {})
