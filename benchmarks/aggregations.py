@@ -358,6 +358,9 @@ def report(which: str = "default", rnd: int = 29) -> str:
             + ("" if scored.get("ensemble_repeats", True) else " [not repeated: g unpaired]"),
             "members_falls": float(np.mean([_falls(ln[k]) for k in members])),
             "members_mean": float(np.mean([np.mean(ep[k]) for k in members])),
+            # Not a policy: per start state, the member that did best there in hindsight,
+            # minus the held-out best member: the most a choice among members could add.
+            "hindsight_g": float((np.max([ep[k] for k in members], axis=0) - best).mean()),
         }
         for pol in (ENSEMBLE, *candidates):
             x = np.array(scored["episode_returns"][pol])
@@ -383,6 +386,8 @@ def report(which: str = "default", rnd: int = 29) -> str:
         "episodes each, paired by start state with the committed rescore. g = policy minus "
         "the held-out best member; d = candidate minus Eq. 6 ensemble."
         + (
+            " Hindsight: per start state the member best there, minus the held-out best "
+            "member (not a policy: the most a choice among members could add)."
             " Voting's diagnostics: switch = share of steps whose acting member differs "
             "from the step before; top = the most-chosen member's share of steps; rho = "
             "Spearman, over members, of share of steps and committed mean return; gap = "
@@ -438,6 +443,8 @@ def report(which: str = "default", rnd: int = 29) -> str:
 
         label = f"{algo} {budget or '1M+3M'} {env or 'both envs'} ({len(sel)} trials)"
         parts = [f"ensemble g {ms(ENSEMBLE + '_g')}"]
+        if diag_cols:
+            parts.append(f"hindsight best member per episode (not a policy) g {ms('hindsight_g')}")
         parts += [f"falls: members' mean {ms('members_falls')}, ensemble {ms(ENSEMBLE + '_falls')}"]
         for c in candidates:
             parts.append(f"{c}: d {ms(c + '_d')}, g {ms(c + '_g')}, falls {ms(c + '_falls')}")

@@ -513,7 +513,9 @@ class DEPOConfig(PPOConfig):
                 when exploring, means when not), "median" / "elite" (the one
                 member with the median / best latest evaluation return; the
                 average until the first evaluation), "voting" (at each state the
-                member whose critic value is highest). Evaluation reports all.
+                member whose critic value is highest; with critic_on_shared_batch the
+                critics learn one target and barely differ, docs/learning.md round
+                31). Evaluation reports all.
             use_data_sharing: Train every member on the shared batch (default).
                 False ("w/o Sharing", Fig. 6): each member's actor and DVN losses
                 use only the rows it collected.
