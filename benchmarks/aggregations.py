@@ -359,7 +359,8 @@ def report(which: str = "default", rnd: int = 29) -> str:
             "members_falls": float(np.mean([_falls(ln[k]) for k in members])),
             "members_mean": float(np.mean([np.mean(ep[k]) for k in members])),
             # Not a policy: per start state, the member that did best there in hindsight,
-            # minus the held-out best member: the most a choice among members could add.
+            # minus the held-out best member: the most a choice of one member per
+            # episode could add (a choice per step can add more).
             "hindsight_g": float((np.max([ep[k] for k in members], axis=0) - best).mean()),
         }
         for pol in (ENSEMBLE, *candidates):
@@ -387,7 +388,7 @@ def report(which: str = "default", rnd: int = 29) -> str:
         "the held-out best member; d = candidate minus Eq. 6 ensemble."
         + (
             " Hindsight: per start state the member best there, minus the held-out best "
-            "member (not a policy: the most a choice among members could add)."
+            "member (not a policy: the most a choice of one member per episode could add)."
             " Voting's diagnostics: switch = share of steps whose acting member differs "
             "from the step before; top = the most-chosen member's share of steps; rho = "
             "Spearman, over members, of share of steps and committed mean return; gap = "
