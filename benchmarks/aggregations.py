@@ -212,7 +212,7 @@ def voting_diagnostics(episodes: list, num_policies: int) -> dict:
     allk = np.concatenate(chosen)
     return {
         "switch_rate": switches / max(pairs, 1),
-        "member_share": [float((allk == k).mean()) for k in range(num_policies)],
+        "member_share": (np.bincount(allk, minlength=num_policies) / len(allk)).tolist(),
         "critic_gap": float((values.max(1) - values.mean(1)).mean()),
         "value_std": float(values.mean(1).std()),
     }
@@ -422,7 +422,7 @@ def report(which: str = "default", rnd: int = 29) -> str:
             cells += [f"{r[k]:.3f}" for k in ("switch_rate", "top_share", "rho", "gap_ratio")]
         out.append("| " + " | ".join(cells) + " |")
     out += ["", "Pooled (mean +- SE over trials):", ""]
-    groups = [(a, b, e) for a in ("DEPO", "IPPO") for b in ("1M", "3M", None) for e in (None,)]
+    groups = [(a, b, None) for a in ("DEPO", "IPPO") for b in ("1M", "3M", None)]
     groups += [
         (a, b, e) for a in ("DEPO", "IPPO") for b in ("1M", "3M") for e in ("Hopper", "Walker2d")
     ]
